@@ -1,0 +1,151 @@
+"""Shaft encoders: what the rig's drives report, computed from the true shaft angles.
+
+Model (ours, that of an incremental/absolute optical encoder read by a drive)::
+
+    count_k    = floor((angle_k + noise_k) / q),      q = 2π / counts_per_rev,  noise ~ N(0, std²)
+    angle_meas = q·count_k
+    vel_meas   = q·(count_k - count_k-1) / control_period
+
+Noise is added to the shaft angle *before* the count: electrical or mechanical jitter shows up as
+count jitter, and every reading stays a whole number of counts, as on a rig. Without noise the
+reading lies in (angle - q, angle], so the error is below one count. Velocity is the count
+difference over one control period (zero on the reset reading, which has no previous count).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import ConfigDict
+
+from mms_twin.control.base import N_MOTORS, Measurement
+
+TWO_PI = 2.0 * math.pi
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class SensorSpec:
+    """Encoder resolution and noise.
+
+    Attributes
+    ----------
+    motor_counts_per_rev : int
+        Counts per motor-shaft revolution (> 0; default 17 bit).
+    load_counts_per_rev : int
+        Counts per load-shaft revolution (> 0; default 20 bit).
+    motor_noise_std, load_noise_std : float
+        Std of the angle noise added before counting, rad, >= 0.
+    """
+
+    __pydantic_config__ = ConfigDict(extra="forbid")
+
+    motor_counts_per_rev: int = 131072
+    load_counts_per_rev: int = 1048576
+    motor_noise_std: float = 0.0
+    load_noise_std: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("motor_counts_per_rev", "load_counts_per_rev"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ValueError(f"sensors.{name} must be an integer > 0, got {value!r}")
+        for name in ("motor_noise_std", "load_noise_std"):
+            value = getattr(self, name)
+            if not (value >= 0 and math.isfinite(value)):
+                raise ValueError(f"sensors.{name} must be >= 0, got {value}")
+
+    @property
+    def motor_resolution(self) -> float:
+        """q of the motor encoders, rad per count."""
+        return TWO_PI / self.motor_counts_per_rev
+
+    @property
+    def load_resolution(self) -> float:
+        """q of the load encoder, rad per count."""
+        return TWO_PI / self.load_counts_per_rev
+
+
+class Encoders:
+    """Four motor-shaft encoders and one load-shaft encoder read once per control period.
+
+    Parameters
+    ----------
+    spec : SensorSpec
+    control_period : float
+        s, > 0; the velocity is the count difference over it.
+    """
+
+    def __init__(self, spec: SensorSpec, control_period: float) -> None:
+        if not control_period > 0:
+            raise ValueError(f"sensors.control_period must be > 0, got {control_period}")
+        self.spec = spec
+        self.control_period = control_period
+        self._m_q = spec.motor_resolution
+        self._l_q = spec.load_resolution
+        self._m_inv_q = 1.0 / self._m_q
+        self._l_inv_q = 1.0 / self._l_q
+        self._m_vel = self._m_q / control_period
+        self._l_vel = self._l_q / control_period
+        self._m_std = spec.motor_noise_std
+        self._l_std = spec.load_noise_std
+        self._rng: np.random.Generator | None = None
+        self._m_prev = np.zeros(N_MOTORS)
+        self._l_prev = 0.0
+
+    def _count(
+        self, motor_angles: npt.NDArray[np.float64], load_angle: float
+    ) -> tuple[npt.NDArray[np.float64], float]:
+        rng = self._rng
+        if rng is None:
+            raise RuntimeError("Encoders.reset(rng, ...) must be called before read()")
+        if self._m_std > 0.0:
+            motor_angles = motor_angles + self._m_std * rng.standard_normal(N_MOTORS)
+        if self._l_std > 0.0:
+            load_angle = load_angle + self._l_std * float(rng.standard_normal())
+        # Counts kept as float64: exact integers up to 2^53 counts.
+        return np.floor(motor_angles * self._m_inv_q), math.floor(load_angle * self._l_inv_q)
+
+    def reset(
+        self,
+        rng: np.random.Generator,
+        *,
+        time: float,
+        motor_angles: npt.NDArray[np.float64],
+        load_angle: float,
+    ) -> Measurement:
+        """Start counting at the given true angles (motor side rad, load rad); velocities 0."""
+        self._rng = rng
+        motor_count, load_count = self._count(np.asarray(motor_angles, dtype=np.float64), load_angle)
+        self._m_prev = motor_count
+        self._l_prev = load_count
+        return Measurement(
+            time=time,
+            motor_angles=motor_count * self._m_q,
+            motor_velocities=np.zeros(N_MOTORS),
+            load_angle=load_count * self._l_q,
+            load_velocity=0.0,
+        )
+
+    def read(
+        self, *, time: float, motor_angles: npt.NDArray[np.float64], load_angle: float
+    ) -> Measurement:
+        """Reading one control period after the previous one (see module notes).
+
+        ``motor_angles`` shape (4,), rad, motor side; ``load_angle`` rad. The returned arrays are
+        new (never views of the inputs or of internal state).
+        """
+        motor_count, load_count = self._count(motor_angles, load_angle)
+        motor_velocities = (motor_count - self._m_prev) * self._m_vel
+        load_velocity = (load_count - self._l_prev) * self._l_vel
+        self._m_prev = motor_count
+        self._l_prev = load_count
+        return Measurement(
+            time=time,
+            motor_angles=motor_count * self._m_q,
+            motor_velocities=motor_velocities,
+            load_angle=load_count * self._l_q,
+            load_velocity=load_velocity,
+        )
