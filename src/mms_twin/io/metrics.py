@@ -1,0 +1,178 @@
+"""Run metrics of METHOD.md §7, computed from the trace columns alone.
+
+Because they read only ``trace.parquet``'s columns (names from :mod:`mms_twin.io.trace`), anyone
+can recompute ``summary.json``'s metrics from the trace.
+
+Integrals over time use the control period T as the weight of each tick (rectangle rule). For
+torques that is exact: the drive holds each commanded torque for one period (zero-order hold), so
+∫u²dt = Σ_k u_k²·T. For the error it is the usual discretisation at the control rate.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import numpy.typing as npt
+
+from mms_twin.io.trace import motor_columns
+
+__all__ = ["REVERSAL_WINDOW", "compute_metrics", "reversal_indices"]
+
+REVERSAL_WINDOW = 0.2
+"""s, how long after a reversal of dy_d/dt its peak error is looked for (issue 4)."""
+
+_Array = npt.NDArray[np.float64]
+
+
+def reversal_indices(reference_velocity: npt.ArrayLike) -> npt.NDArray[np.intp]:
+    """Ticks at which the reference velocity reverses direction.
+
+    A reversal is a sample whose velocity has the opposite sign of the last *nonzero* velocity
+    before it; exact zeros (a hold between a ramp up and a ramp down) are skipped, so
+    ``+, 0, 0, -`` is one reversal, at the first ``-``, and a start from rest is none.
+
+    Parameters
+    ----------
+    reference_velocity : array_like, shape (n,)
+        dy_d/dt per tick, rad/s.
+
+    Returns
+    -------
+    ndarray of intp
+        Indices of the first sample after each reversal, increasing.
+    """
+    sign = np.sign(np.asarray(reference_velocity, dtype=np.float64))
+    nonzero = np.flatnonzero(sign != 0)
+    if nonzero.size < 2:
+        return np.zeros(0, dtype=np.intp)
+    flips = sign[nonzero[1:]] != sign[nonzero[:-1]]
+    return nonzero[1:][flips]
+
+
+def _rms(x: _Array) -> float:
+    return float(np.sqrt(np.mean(x * x))) if x.size else 0.0
+
+
+def _max_abs(x: _Array) -> float:
+    return float(np.max(np.abs(x))) if x.size else 0.0
+
+
+def _motor_stack(trace: Mapping[str, _Array], pattern: str) -> _Array:
+    """The four per-motor columns of ``pattern`` as one array, shape (4, n)."""
+    return np.stack([np.asarray(trace[name], dtype=np.float64) for name in motor_columns(pattern)])
+
+
+def compute_metrics(
+    trace: Mapping[str, npt.ArrayLike],
+    *,
+    backlash_half_width: float,
+    steady_start: float,
+    control_period: float,
+    reversal_window: float = REVERSAL_WINDOW,
+) -> dict[str, float]:
+    """Metrics of one run (METHOD.md §7), as plain finite floats in SI units.
+
+    Parameters
+    ----------
+    trace : mapping str -> array_like, each shape (n,)
+        Trace columns (:func:`mms_twin.io.trace.standard_columns` names). Needs ``time``,
+        ``error``, ``envelope``, ``reference_velocity``, ``motor{i}_torque``, ``motor{i}_bias``
+        and ``backlash{i}``; ``penetration`` is used if present.
+    backlash_half_width : float
+        alpha, rad, load side (METHOD.md §1): motor i is in the backlash band while |z_i| < alpha.
+    steady_start : float
+        s; the steady window is ``time >= steady_start``.
+    control_period : float
+        T, s, weight of each tick in the time integrals.
+    reversal_window : float, optional
+        s, window after each reversal of dy_d/dt searched for the peak error (default 0.2 s).
+
+    Returns
+    -------
+    dict of str -> float
+        ``rms_error``, ``max_abs_error`` (rad), ``iae`` = ∫|e|dt (rad·s);
+        ``steady_rms_error``, ``steady_max_abs_error``, ``steady_iae`` over the steady window;
+        ``envelope_violation_fraction``: share of ticks with |e| >= rho_env (in [0, 1]);
+        ``reversal_peak_error``: largest |e| within ``reversal_window`` after any reversal (rad),
+        ``reversal_count``;
+        ``bias_energy`` = ∫Σ_i|ω_i|dt (N·m·s) and ``bias_energy_sq`` = ∫Σ_i ω_i²dt (N²·m²·s),
+        both from the bias torque ω_i **motor side**;
+        ``control_energy`` = ∫Σ_i u_i²dt (N²·m²·s) from the applied torque **motor side**
+        (multiply by n² for the load-referred u_i of METHOD.md §1);
+        ``band_time_fraction``: share of ticks with any |z_i| < alpha (in [0, 1]);
+        ``max_penetration`` (m, 0 without the column); ``duration`` (s, n·T);
+        ``nonfinite_ticks``: ticks with a non-finite error (left out of every metric).
+        A metric without data (no reversal, empty steady window, empty trace) is 0.0.
+
+    Raises
+    ------
+    ValueError
+        If ``control_period`` is not > 0 or ``backlash_half_width`` is negative.
+    KeyError
+        If a needed column is missing.
+
+    Notes
+    -----
+    METHOD.md §7: e(t) = theta_m - y_d; the envelope rho_env(t) = (rho0 - rho_inf)·e^(-l·t) +
+    rho_inf is the scenario's, already evaluated per tick in the ``envelope`` column.
+    """
+    if not control_period > 0:
+        raise ValueError(f"metrics.control_period must be > 0, got {control_period}")
+    if not backlash_half_width >= 0:
+        raise ValueError(f"metrics.backlash_half_width must be >= 0, got {backlash_half_width}")
+    dt = float(control_period)
+
+    time = np.asarray(trace["time"], dtype=np.float64)
+    error = np.asarray(trace["error"], dtype=np.float64)
+    envelope = np.asarray(trace["envelope"], dtype=np.float64)
+    ref_velocity = np.asarray(trace["reference_velocity"], dtype=np.float64)
+    torque = _motor_stack(trace, "motor{i}_torque")
+    bias = _motor_stack(trace, "motor{i}_bias")
+    backlash = _motor_stack(trace, "backlash{i}")
+
+    # A diverged last tick may hold NaN; keep it out rather than poison every number.
+    finite = np.isfinite(error)
+    abs_e = np.abs(error)
+    e_ok = error[finite]
+    steady = finite & (time >= steady_start)
+    e_steady = error[steady]
+
+    n_ok = int(finite.sum())
+    violation = float(np.count_nonzero(abs_e[finite] >= envelope[finite]) / n_ok) if n_ok else 0.0
+
+    reversals = reversal_indices(ref_velocity)
+    peak = 0.0
+    # time increases by one period per tick, so each window is a slice found by bisection.
+    stops = np.searchsorted(time, time[reversals] + reversal_window, side="right")
+    for start, stop in zip(reversals, stops):
+        window = abs_e[start:stop][finite[start:stop]]
+        if window.size:
+            peak = max(peak, float(window.max()))
+
+    def integral(x: _Array) -> float:
+        return float(np.sum(x[np.isfinite(x)]) * dt)
+
+    in_band = np.any(np.abs(backlash) < backlash_half_width, axis=0)
+    n = time.size
+    penetration = np.asarray(trace["penetration"], dtype=np.float64) if "penetration" in trace else np.zeros(0)
+    penetration = penetration[np.isfinite(penetration)]
+
+    return {
+        "rms_error": _rms(e_ok),
+        "max_abs_error": _max_abs(e_ok),
+        "iae": float(np.sum(np.abs(e_ok)) * dt),
+        "steady_rms_error": _rms(e_steady),
+        "steady_max_abs_error": _max_abs(e_steady),
+        "steady_iae": float(np.sum(np.abs(e_steady)) * dt),
+        "envelope_violation_fraction": violation,
+        "reversal_peak_error": peak,
+        "reversal_count": float(reversals.size),
+        "bias_energy": integral(np.abs(bias).sum(axis=0)),
+        "bias_energy_sq": integral((bias * bias).sum(axis=0)),
+        "control_energy": integral((torque * torque).sum(axis=0)),
+        "band_time_fraction": float(np.count_nonzero(in_band) / n) if n else 0.0,
+        "max_penetration": float(penetration.max()) if penetration.size else 0.0,
+        "duration": n * dt,
+        "nonfinite_ticks": float(n - n_ok),
+    }

@@ -1,0 +1,222 @@
+"""The per-tick trace: its column schema and a preallocated buffer the closed loop writes into.
+
+The schema lives here and only here (:func:`standard_columns`); ``trace.parquet``, the metrics,
+the Rerun sink and the comparison plots all read columns by these names.
+
+Layout of the standard schema (one row per control tick, all float64, SI units)::
+
+    time                       s, controller clock
+    load_angle, load_velocity  rad, rad/s, true load state
+    reference                  y_d, rad
+    reference_velocity         dy_d/dt, rad/s
+    error                      e = load_angle - reference, rad (METHOD.md §7)
+    envelope                   rho_env(t), rad, the scenario's prescribed envelope
+    motor1_angle..motor4_angle             rad, motor side
+    motor1_velocity..motor4_velocity       rad/s, motor side
+    motor1_torque..motor4_torque           N·m, applied, motor side (bias included)
+    motor1_bias..motor4_bias               N·m, the bias part of the torque, motor side
+    backlash1..backlash4                   z_i = motor_angle_i/n - load_angle, rad, load side
+    mesh1_torque..mesh4_torque             N·m, transmitted to the load, load side
+    penetration                m, deepest tooth penetration in the last period
+    ctrl.<name>                the controller's ``signal_names``, in its order
+
+Each per-motor quantity occupies four *adjacent* columns in motor order, so the loop can write a
+shape-(4,) array with one slice: ``row[i:i + 4] = motor_angles`` with
+``i = buf.index("motor1_angle")``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from mms_twin import MOTOR_NAMES
+
+__all__ = [
+    "BASE_COLUMNS",
+    "CTRL_PREFIX",
+    "MOTOR_QUANTITIES",
+    "TraceBuffer",
+    "motor_columns",
+    "standard_columns",
+]
+
+BASE_COLUMNS: tuple[str, ...] = (
+    "time",
+    "load_angle",
+    "load_velocity",
+    "reference",
+    "reference_velocity",
+    "error",
+    "envelope",
+)
+"""Scalar columns that open every trace, in order."""
+
+MOTOR_QUANTITIES: tuple[str, ...] = (
+    "motor{i}_angle",
+    "motor{i}_velocity",
+    "motor{i}_torque",
+    "motor{i}_bias",
+    "backlash{i}",
+    "mesh{i}_torque",
+)
+"""Per-motor column patterns, each expanded for i = 1..4 into four adjacent columns."""
+
+CTRL_PREFIX = "ctrl."
+"""Prefix of the controller's internal signals in the trace."""
+
+
+def motor_columns(pattern: str) -> tuple[str, ...]:
+    """The four column names of one per-motor quantity, e.g. ``"motor{i}_torque"``."""
+    return tuple(pattern.format(i=i) for i in range(1, len(MOTOR_NAMES) + 1))
+
+
+def standard_columns(signal_names: Sequence[str]) -> tuple[str, ...]:
+    """The fixed trace schema followed by the controller's signals as ``ctrl.<name>``.
+
+    Parameters
+    ----------
+    signal_names : sequence of str
+        The controller's ``signal_names`` (without prefix), in its order.
+
+    Returns
+    -------
+    tuple of str
+        Column names in trace order (see the module docstring for units and sides).
+
+    Raises
+    ------
+    ValueError
+        If a signal name is empty or repeated.
+    """
+    columns = list(BASE_COLUMNS)
+    for pattern in MOTOR_QUANTITIES:
+        columns.extend(motor_columns(pattern))
+    columns.append("penetration")
+    for name in signal_names:
+        if not name:
+            raise ValueError(f"controller.signal_names must be non-empty strings, got {name!r}")
+        columns.append(CTRL_PREFIX + name)
+    return tuple(columns)
+
+
+class TraceBuffer:
+    """Preallocated float64 table, one row per control tick, written one row at a time.
+
+    Storage is one C-contiguous ``(capacity, n_columns)`` array, so writing a tick is a single
+    contiguous row copy. Unwritten cells are NaN (a half-filled row is visible as such). If more
+    rows than ``capacity`` are appended the buffer doubles (amortised O(1)); size it from the
+    scenario's tick count to never pay that.
+
+    Parameters
+    ----------
+    columns : sequence of str
+        Column names, unique; usually :func:`standard_columns`.
+    capacity : int
+        Rows to preallocate, >= 1.
+
+    Examples
+    --------
+    >>> buf = TraceBuffer(("time", "x"), capacity=2)
+    >>> buf.append(np.array([0.0, 1.5]))
+    >>> row = buf.next_row(); row[:] = (0.001, 1.6)
+    >>> len(buf), buf.column("x").tolist()
+    (2, [1.5, 1.6])
+    """
+
+    __slots__ = ("_columns", "_index", "_data", "_n")
+
+    def __init__(self, columns: Sequence[str], capacity: int) -> None:
+        cols = tuple(columns)
+        if len(set(cols)) != len(cols):
+            dupes = sorted({c for c in cols if cols.count(c) > 1})
+            raise ValueError(f"trace.columns must be unique, got duplicates {dupes}")
+        if not cols:
+            raise ValueError("trace.columns must be non-empty, got ()")
+        if not (isinstance(capacity, (int, np.integer)) and capacity >= 1):
+            raise ValueError(f"trace.capacity must be an integer >= 1, got {capacity!r}")
+        self._columns = cols
+        self._index = {name: j for j, name in enumerate(cols)}
+        self._data = np.full((int(capacity), len(cols)), np.nan)
+        self._n = 0
+
+    # -- writing (hot path) -------------------------------------------------------------------
+
+    def append(self, values: npt.ArrayLike) -> None:
+        """Write one row, ``values`` of shape ``(n_columns,)`` in column order."""
+        n = self._n
+        if n == self._data.shape[0]:
+            self._grow()
+        self._data[n] = values
+        self._n = n + 1
+
+    def next_row(self) -> npt.NDArray[np.float64]:
+        """Claim the next row and return it as a writable view, shape ``(n_columns,)``.
+
+        Lets the loop fill a row by slices without building a temporary array; the row counts as
+        written as soon as it is claimed.
+        """
+        n = self._n
+        if n == self._data.shape[0]:
+            self._grow()
+        self._n = n + 1
+        return self._data[n]
+
+    def _grow(self) -> None:
+        grown = np.full((2 * self._data.shape[0], self._data.shape[1]), np.nan)
+        grown[: self._n] = self._data[: self._n]
+        self._data = grown
+
+    # -- reading ------------------------------------------------------------------------------
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """Column names in order."""
+        return self._columns
+
+    @property
+    def capacity(self) -> int:
+        """Rows currently allocated."""
+        return self._data.shape[0]
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._index
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._columns)
+
+    def index(self, name: str) -> int:
+        """Position of column ``name`` in a row (raises ``KeyError`` naming it if absent)."""
+        try:
+            return self._index[name]
+        except KeyError:
+            raise KeyError(f"trace has no column {name!r}") from None
+
+    def column(self, name: str) -> npt.NDArray[np.float64]:
+        """Rows written so far of one column: a strided read-only view, shape ``(len(self),)``.
+
+        The view is invalidated by a later growth of the buffer; copy it to keep it.
+        """
+        view = self._data[: self._n, self.index(name)]
+        view.flags.writeable = False
+        return view
+
+    def rows(self, start: int = 0, stop: int | None = None) -> npt.NDArray[np.float64]:
+        """Read-only view of written rows ``start:stop``, shape ``(rows, n_columns)``."""
+        stop = self._n if stop is None else min(stop, self._n)
+        view = self._data[start:stop]
+        view.flags.writeable = False
+        return view
+
+    def as_dict(self, start: int = 0, stop: int | None = None) -> dict[str, npt.NDArray[np.float64]]:
+        """Rows ``start:stop`` (default: all written) as contiguous copies, ``{name: (rows,)}``.
+
+        Column order is schema order; the arrays share no memory with the buffer (safe to keep and to write).
+        """
+        block = np.array(self.rows(start, stop).T, order="C", copy=True)
+        return {name: block[j] for j, name in enumerate(self._columns)}
