@@ -98,6 +98,7 @@ class Encoders:
     def _count(
         self, motor_angles: npt.NDArray[np.float64], load_angle: float
     ) -> tuple[npt.NDArray[np.float64], float]:
+        """Counts (float64, exact integers up to 2^53) of the noisy angles; a new motor array."""
         rng = self._rng
         if rng is None:
             raise RuntimeError("Encoders.reset(rng, ...) must be called before read()")
@@ -105,8 +106,9 @@ class Encoders:
             motor_angles = motor_angles + self._m_std * rng.standard_normal(N_MOTORS)
         if self._l_std > 0.0:
             load_angle = load_angle + self._l_std * float(rng.standard_normal())
-        # Counts kept as float64: exact integers up to 2^53 counts.
-        return np.floor(motor_angles * self._m_inv_q), math.floor(load_angle * self._l_inv_q)
+        counts = motor_angles * self._m_inv_q
+        np.floor(counts, out=counts)  # in place: read() runs every tick, temporaries cost
+        return counts, math.floor(load_angle * self._l_inv_q)
 
     def reset(
         self,
@@ -138,7 +140,8 @@ class Encoders:
         new (never views of the inputs or of internal state).
         """
         motor_count, load_count = self._count(motor_angles, load_angle)
-        motor_velocities = (motor_count - self._m_prev) * self._m_vel
+        motor_velocities = motor_count - self._m_prev
+        motor_velocities *= self._m_vel
         load_velocity = (load_count - self._l_prev) * self._l_vel
         self._m_prev = motor_count
         self._l_prev = load_count
