@@ -1,0 +1,506 @@
+"""Rerun logging of a run: buffered trace columns, the gear train in 3D, and a blueprint.
+
+Performance rule (DESIGN.md): never one ``rr.log`` per tick. The loop buffers ticks in a
+:class:`~mms_twin.io.trace.TraceBuffer` and hands a block of rows to :meth:`RerunSink.send_chunk`,
+which sends each entity's block with one ``send_columns`` call. ``rr.log`` is used only for
+static data (series styles, meshes, view coordinates).
+
+Entities (timeline ``sim_time``, a duration in s)::
+
+    load/angle         load angle, reference, reference ± envelope                   rad
+    error              e, +envelope, -envelope                                       rad
+    torque/motor{i}    applied torque, its bias part                           N·m, motor side
+    backlash           z_1..z_4, +alpha, -alpha                                 rad, load side
+    ctrl/<name>        each controller signal (``ctrl.<name>`` columns)
+    state/...          velocities, motor angles, mesh torques, penetration
+    world/<body>       static Mesh3D per body (its visual geoms merged) + Transform3D at
+                       display rate, bodies ``load``, ``motor1``..``motor4``
+
+A run ends with :meth:`RerunSink.close`; until then the file is ``.<name>.partial`` next to the
+target, so an interrupted run never leaves a ``recording.rrd`` that looks whole.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import warnings
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from mms_twin import LOAD_NAME, MOTOR_NAMES
+from mms_twin.io.trace import CTRL_PREFIX, motor_columns
+
+if TYPE_CHECKING:
+    import mujoco
+
+__all__ = ["TIMELINE", "RerunSink", "body_meshes", "wesn_signal_columns"]
+
+TIMELINE = "sim_time"
+"""Name of the Rerun timeline (a duration, s of simulated time)."""
+
+BODY_NAMES: tuple[str, ...] = (LOAD_NAME, *MOTOR_NAMES)
+
+# Motor colours shared by every per-motor plot and the 3D pinions (tab10-like, RGB).
+MOTOR_COLORS: tuple[tuple[int, int, int], ...] = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40))
+LOAD_COLOR = (150, 150, 160)
+REFERENCE_COLOR = (0, 0, 0)
+ENVELOPE_COLOR = (160, 160, 160)
+ALPHA_COLOR = (120, 120, 120)
+
+
+def wesn_signal_columns(columns: Sequence[str]) -> tuple[str, ...]:
+    """Controller signal columns shown in the WESN view: ``ctrl.*`` containing 'wesn' or 'norm'."""
+    return tuple(
+        c for c in columns if c.startswith(CTRL_PREFIX) and ("wesn" in c.lower() or "norm" in c.lower())
+    )
+
+
+def _entity_part(name: str) -> str:
+    """A controller signal name as one entity-path part (Rerun splits paths on '/')."""
+    return re.sub(r"[^A-Za-z0-9_\-]", "_", name)
+
+
+# -- MuJoCo geometry → Mesh3D -------------------------------------------------------------------
+
+_BOX_FACES = np.array(
+    [[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
+     [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]],
+    dtype=np.uint32,
+)  # fmt: skip
+
+
+def _box(half: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32]]:
+    sx, sy, sz = half
+    verts = np.array(
+        [[-sx, -sy, -sz], [sx, -sy, -sz], [sx, sy, -sz], [-sx, sy, -sz],
+         [-sx, -sy, sz], [sx, -sy, sz], [sx, sy, sz], [-sx, sy, sz]]
+    )  # fmt: skip
+    return verts, _BOX_FACES
+
+
+def _cylinder(radius: float, half_height: float, segments: int = 48) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32]]:
+    a = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+    ring = np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1)
+    bottom = np.column_stack([ring, np.full(segments, -half_height)])
+    top = np.column_stack([ring, np.full(segments, half_height)])
+    verts = np.vstack([bottom, top, [[0, 0, -half_height], [0, 0, half_height]]])
+    k = np.arange(segments)
+    k1 = (k + 1) % segments
+    cb, ct = 2 * segments, 2 * segments + 1
+    faces = np.vstack([
+        np.column_stack([k, k1, k1 + segments]),
+        np.column_stack([k, k1 + segments, k + segments]),
+        np.column_stack([np.full(segments, cb), k1, k]),
+        np.column_stack([np.full(segments, ct), k + segments, k1 + segments]),
+    ]).astype(np.uint32)  # fmt: skip
+    return verts, faces
+
+
+def _quat_to_matrix(q: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Rotation matrix of a unit quaternion (w, x, y, z), MuJoCo's convention."""
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+def body_meshes(
+    model: mujoco.MjModel, body_names: Sequence[str], *, max_group: int = 2
+) -> dict[str, tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], npt.NDArray[np.uint8]]]:
+    """Merge each body's visible geoms into one triangle mesh in the body frame.
+
+    Parameters
+    ----------
+    model : mujoco.MjModel
+    body_names : sequence of str
+        Bodies to export (each must exist).
+    max_group : int, optional
+        Geoms with ``geom_group <= max_group`` are exported (MuJoCo's viewer shows 0..2).
+
+    Returns
+    -------
+    dict name -> (vertices (V, 3) m, triangles (F, 3) uint32, vertex colours (V, 4) uint8)
+        Mesh, box and cylinder geoms are exported; other primitives are skipped. A body
+        without exportable geoms is left out.
+    """
+    import mujoco
+
+    out = {}
+    for body in body_names:
+        body_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
+        if body_id < 0:
+            raise ValueError(f"rerun.model has no body named {body!r}")
+        verts_all, faces_all, colors_all = [], [], []
+        offset = 0
+        for g in np.flatnonzero(model.geom_bodyid == body_id):
+            if model.geom_group[g] > max_group:
+                continue
+            gtype = model.geom_type[g]
+            if gtype == mujoco.mjtGeom.mjGEOM_MESH:
+                m = model.geom_dataid[g]
+                va, vn = model.mesh_vertadr[m], model.mesh_vertnum[m]
+                fa, fn = model.mesh_faceadr[m], model.mesh_facenum[m]
+                verts = np.asarray(model.mesh_vert[va : va + vn], dtype=np.float64)
+                faces = np.asarray(model.mesh_face[fa : fa + fn], dtype=np.uint32)
+            elif gtype == mujoco.mjtGeom.mjGEOM_BOX:
+                verts, faces = _box(model.geom_size[g])
+            elif gtype == mujoco.mjtGeom.mjGEOM_CYLINDER:
+                verts, faces = _cylinder(model.geom_size[g][0], model.geom_size[g][1])
+            else:
+                continue
+            # Geom frame -> body frame (MuJoCo already folds the mesh offset into geom_pos/quat).
+            verts = verts @ _quat_to_matrix(model.geom_quat[g]).T + model.geom_pos[g]
+            rgba = np.clip(np.asarray(model.geom_rgba[g]) * 255.0, 0, 255).astype(np.uint8)
+            verts_all.append(verts)
+            faces_all.append(faces + offset)
+            colors_all.append(np.broadcast_to(rgba, (len(verts), 4)))
+            offset += len(verts)
+        if verts_all:
+            out[body] = (np.vstack(verts_all), np.vstack(faces_all), np.vstack(colors_all))
+    return out
+
+
+class RerunSink:
+    """Send a run to Rerun: a ``.rrd`` file, a spawned viewer, and/or a running viewer.
+
+    Parameters
+    ----------
+    application_id : str, optional
+        Rerun application id (the blueprint is stored per application).
+    recording_path : path or None
+        Where to save the recording (``recording.rrd``); ``None`` for no file.
+    spawn : bool, optional
+        Start a local viewer and stream to it (never in tests or CI).
+    connect_url : str or None, optional
+        Stream to a running viewer, e.g. ``rerun+http://127.0.0.1:9876/proxy``.
+    backlash_half_width : float
+        alpha, rad, load side: drawn as ±alpha lines around z_i.
+    model : mujoco.MjModel or None, optional
+        The twin's model, for the 3D view; ``None`` leaves the view out.
+    body_names : sequence of str, optional
+        Bodies to draw; each has a hinge joint of the same name (DESIGN.md contract).
+    display_rate : float, optional
+        Hz, rate of the 3D poses sent by :meth:`send_chunk` (default 30).
+    recording_id : str or None, optional
+        Fixed id (e.g. derived from the scenario and seed) so reruns are comparable.
+
+    All outputs may be combined; with none, the sink accepts calls and does nothing (so a
+    benchmark can run the same loop without logging).
+
+    Raises
+    ------
+    ValueError
+        On a negative ``backlash_half_width`` or ``display_rate`` <= 0.
+    """
+
+    def __init__(
+        self,
+        *,
+        application_id: str = "mms-twin",
+        recording_path: str | os.PathLike[str] | None,
+        spawn: bool = False,
+        connect_url: str | None = None,
+        backlash_half_width: float,
+        model: mujoco.MjModel | None = None,
+        body_names: Sequence[str] = BODY_NAMES,
+        display_rate: float = 30.0,
+        recording_id: str | None = None,
+        spawn_port: int = 9876,
+    ) -> None:
+        if not backlash_half_width >= 0:
+            raise ValueError(f"rerun.backlash_half_width must be >= 0, got {backlash_half_width}")
+        if not display_rate > 0:
+            raise ValueError(f"rerun.display_rate must be > 0, got {display_rate}")
+        import rerun as rr
+
+        self._rr = rr
+        self._alpha = float(backlash_half_width)
+        self._display_period = 1.0 / display_rate
+        self._last_bucket = np.iinfo(np.int64).min
+        self._body_names = tuple(body_names)
+        self._model = model
+        self._data = None
+        self._qpos_adr: dict[str, int] = {}
+        self._styled: set[str] = set()
+        self._offsets: dict[tuple[int, int], npt.NDArray[np.int32]] = {}
+        self._columns: tuple[str, ...] | None = None
+        self._closed = False
+        self.stream_error: str | None = None
+        """Why streaming to a viewer failed at close (``None``: it did not)."""
+        self.flush_timeout = 30.0
+        """s, how long :meth:`close` waits for the sinks to take the data."""
+
+        self._path = Path(recording_path) if recording_path is not None else None
+        self._partial = (
+            self._path.with_name(f".{self._path.name}.partial") if self._path is not None else None
+        )
+        sinks: list[Any] = []
+        if spawn:
+            # Start the viewer without connecting, so it can be one sink among several.
+            rr.spawn(port=spawn_port, connect=False)
+            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{spawn_port}/proxy"))
+        if connect_url is not None:
+            sinks.append(rr.GrpcSink(connect_url))
+        if self._partial is not None:
+            self._partial.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(self._partial))
+        self.enabled = bool(sinks)
+        self._rec = rr.RecordingStream(application_id, recording_id=recording_id, default_enabled=self.enabled)
+        self._sinks = sinks
+        if not self.enabled:
+            return
+        if model is not None:
+            self._setup_model(model)
+        # Sinks are attached when the first chunk defines the columns (the blueprint needs them).
+
+    # -- setup ----------------------------------------------------------------------------------
+
+    def _setup_model(self, model: mujoco.MjModel) -> None:
+        import mujoco
+
+        self._data = mujoco.MjData(model)
+        for name in self._body_names:
+            j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+            if j < 0:
+                raise ValueError(f"rerun.model has no joint named {name!r} (bodies are posed by their joint)")
+            self._qpos_adr[name] = int(model.jnt_qposadr[j])
+        self._meshes = body_meshes(model, self._body_names)
+
+    def _start(self, columns: Sequence[str]) -> None:
+        """Attach sinks with the blueprint, then log the static data."""
+        rr = self._rr
+        self._columns = tuple(columns)
+        self._rec.set_sinks(*self._sinks, default_blueprint=self.blueprint(self._columns))
+        rec = self._rec
+        rec.log("load/angle", rr.SeriesLines(
+            names=["load angle", "reference", "reference + envelope", "reference - envelope"],
+            colors=[LOAD_COLOR, REFERENCE_COLOR, ENVELOPE_COLOR, ENVELOPE_COLOR], widths=[2, 1, 1, 1],
+        ), static=True)  # fmt: skip
+        rec.log("error", rr.SeriesLines(
+            names=["error", "+envelope", "-envelope"],
+            colors=[(200, 30, 30), ENVELOPE_COLOR, ENVELOPE_COLOR], widths=[2, 1, 1],
+        ), static=True)  # fmt: skip
+        for i, color in enumerate(MOTOR_COLORS, start=1):
+            rec.log(f"torque/motor{i}", rr.SeriesLines(
+                names=[f"motor{i} torque", f"motor{i} bias"],
+                colors=[color, tuple(c // 2 for c in color)], widths=[2, 1],
+            ), static=True)  # fmt: skip
+        rec.log("backlash", rr.SeriesLines(
+            names=[*(f"z{i}" for i in range(1, 5)), "+alpha", "-alpha"],
+            colors=[*MOTOR_COLORS, ALPHA_COLOR, ALPHA_COLOR], widths=[2, 2, 2, 2, 1, 1],
+        ), static=True)  # fmt: skip
+        if self._model is not None:
+            rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+            palette = {LOAD_NAME: LOAD_COLOR, **dict(zip(MOTOR_NAMES, MOTOR_COLORS))}
+            for body, (verts, faces, colors) in self._meshes.items():
+                if np.all(colors == np.array([127, 127, 127, 255], dtype=np.uint8)):
+                    # The model kept MuJoCo's default grey: colour pinions like their plots.
+                    colors = np.broadcast_to((*palette.get(body, LOAD_COLOR), 255), colors.shape)
+                rec.log(f"world/{body}", rr.Mesh3D(
+                    vertex_positions=verts, triangle_indices=faces, vertex_colors=colors,
+                ), static=True)  # fmt: skip
+
+    def blueprint(self, columns: Sequence[str]) -> Any:
+        """The layout the viewer opens with: signals on the left, the gear train on the right."""
+        import rerun.blueprint as rrb
+
+        plots: list[Any] = [
+            rrb.TimeSeriesView(origin="/load", name="load angle, reference ± envelope (rad)"),
+            rrb.TimeSeriesView(origin="/error", name="tracking error ± envelope (rad)"),
+            rrb.Grid(
+                *(rrb.TimeSeriesView(origin=f"/torque/motor{i}", name=f"motor{i} torque & bias (N·m, motor side)")
+                  for i in range(1, 5)),
+                grid_columns=2,
+            ),  # fmt: skip
+            rrb.TimeSeriesView(origin="/backlash", name="backlash z_i ± alpha (rad, load side)"),
+        ]
+        wesn = wesn_signal_columns(columns)
+        if wesn:
+            paths = [f"/ctrl/{_entity_part(c[len(CTRL_PREFIX):])}" for c in wesn]
+            plots.append(rrb.TimeSeriesView(origin="/ctrl", contents=paths, name="WESN weight norms"))
+        left = rrb.Vertical(*plots, row_shares=[2, 2, 3, 2] + ([2] if wesn else []))
+        if self._model is None:
+            return rrb.Blueprint(left, *self._panels())
+        view3d = rrb.Spatial3DView(origin="/world", name="gear train")
+        return rrb.Blueprint(rrb.Horizontal(left, view3d, column_shares=[3, 2]), *self._panels())
+
+    @staticmethod
+    def _panels() -> tuple[Any, ...]:
+        import rerun.blueprint as rrb
+
+        # Room for the plots; keep the time panel, the run is meant to be played back.
+        return (rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
+
+    # -- per chunk ------------------------------------------------------------------------------
+
+    def _style_once(self, entity: str, name: str) -> None:
+        if entity not in self._styled:
+            self._styled.add(entity)
+            self._rec.log(entity, self._rr.SeriesLines(names=[name]), static=True)
+
+    def _scalars_column(self, values: npt.NDArray[np.float64]) -> Any:
+        """``Scalars`` column of ``values`` (rows,) or (rows, series): one batch of ``series``
+        scalars per row. Same result as ``rr.Scalars.columns(scalars=values)``, built directly
+        from the flat array with cached offsets because that call costs ~4x the rest here."""
+        rr = self._rr
+        rows = values.shape[0]
+        width = 1 if values.ndim == 1 else values.shape[1]
+        offsets = self._offsets.get((rows, width))
+        if offsets is None:
+            offsets = self._offsets[(rows, width)] = np.arange(0, rows * width + 1, width, dtype=np.int32)
+        flat = np.ascontiguousarray(values, dtype=np.float64).reshape(-1)
+        return rr.ComponentColumn(rr.Scalars.descriptor_scalars(), rr.components.ScalarBatch(flat), offsets=offsets)
+
+    def send_chunk(self, trace_columns: Mapping[str, npt.ArrayLike]) -> None:
+        """Send a block of ticks: one ``send_columns`` call per entity, plus 3D poses.
+
+        Parameters
+        ----------
+        trace_columns : mapping str -> array_like, each shape (rows,)
+            A block of trace rows (``TraceBuffer.as_dict(start, stop)``) with the standard
+            columns; every chunk must carry the same column set as the first.
+        """
+        if not self.enabled:
+            return
+        if self._closed:
+            raise RuntimeError("RerunSink.send_chunk called after close()")
+        rr = self._rr
+        cols = {name: np.asarray(v, dtype=np.float64) for name, v in trace_columns.items()}
+        if self._columns is None:
+            self._start(tuple(cols))
+        time = cols["time"]
+        if time.size == 0:
+            return
+        # One time column for every entity; timedelta64 converts ~25x faster than float seconds.
+        index = [rr.TimeColumn(TIMELINE, duration=np.round(time * 1e9).astype("timedelta64[ns]"))]
+        rec = self._rec
+
+        def send(entity: str, values: npt.NDArray[np.float64]) -> None:
+            rec.send_columns(entity, indexes=index, columns=[self._scalars_column(values)])
+
+        ref, env = cols["reference"], cols["envelope"]
+        send("load/angle", np.column_stack([cols["load_angle"], ref, ref + env, ref - env]))
+        send("error", np.column_stack([cols["error"], env, -env]))
+        for i, (tq, bias) in enumerate(zip(motor_columns("motor{i}_torque"), motor_columns("motor{i}_bias")), 1):
+            send(f"torque/motor{i}", np.column_stack([cols[tq], cols[bias]]))
+        alpha = np.full(time.size, self._alpha)
+        send("backlash", np.column_stack([*(cols[z] for z in motor_columns("backlash{i}")), alpha, -alpha]))
+        for pattern, entity in (
+            ("motor{i}_angle", "state/motor_angle"),
+            ("motor{i}_velocity", "state/motor_velocity"),
+            ("mesh{i}_torque", "state/mesh_torque"),
+        ):
+            self._style_once(entity, pattern.replace("{i}", "1..4"))
+            send(entity, np.column_stack([cols[c] for c in motor_columns(pattern)]))
+        for name in ("load_velocity", "reference_velocity", "penetration"):
+            if name in cols:
+                self._style_once(f"state/{name}", name)
+                send(f"state/{name}", cols[name])
+        for name, values in cols.items():
+            if name.startswith(CTRL_PREFIX):
+                signal = name[len(CTRL_PREFIX) :]
+                entity = f"ctrl/{_entity_part(signal)}"
+                self._style_once(entity, signal)
+                send(entity, values)
+
+        if self._model is not None:
+            due = self._display_ticks(time)
+            if due.size:
+                angles = {}
+                for body in self._body_names:
+                    column = "load_angle" if body == LOAD_NAME else f"{body}_angle"
+                    angles[body] = cols[column][due]
+                self.send_poses(time[due], angles)
+
+    def _display_ticks(self, time: npt.NDArray[np.float64]) -> npt.NDArray[np.intp]:
+        """Ticks of this chunk that open a new display period (continuing across chunks)."""
+        bucket = np.floor(time / self._display_period + 1e-9).astype(np.int64)
+        previous = np.concatenate([[self._last_bucket], bucket[:-1]])
+        self._last_bucket = int(bucket[-1])
+        return np.flatnonzero(bucket != previous)
+
+    def send_poses(self, times: npt.ArrayLike, angles_by_joint: Mapping[str, npt.ArrayLike]) -> None:
+        """Send body transforms for the 3D view, one ``send_columns`` per body.
+
+        Parameters
+        ----------
+        times : array_like, shape (frames,)
+            s, simulated time of each frame (send these at display rate, not per tick).
+        angles_by_joint : mapping str -> array_like, shape (frames,)
+            Hinge angle (the joint's qpos, rad; motor joints are motor side) per joint; joints not
+            given keep their reference position. Body poses come from MuJoCo's forward kinematics.
+        """
+        if not self.enabled or self._model is None:
+            return
+        import mujoco
+
+        rr = self._rr
+        times = np.asarray(times, dtype=np.float64)
+        model, data = self._model, self._data
+        body_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in self._body_names]
+        frames = times.size
+        pos = np.empty((len(body_ids), frames, 3))
+        quat = np.empty((len(body_ids), frames, 4))
+        angles = {j: np.asarray(a, dtype=np.float64) for j, a in angles_by_joint.items()}
+        data.qpos[:] = model.qpos0
+        for f in range(frames):
+            for joint, a in angles.items():
+                data.qpos[self._qpos_adr[joint]] = a[f]
+            mujoco.mj_kinematics(model, data)
+            pos[:, f] = data.xpos[body_ids]
+            quat[:, f] = data.xquat[body_ids]
+        index = [rr.TimeColumn(TIMELINE, duration=np.round(times * 1e9).astype("timedelta64[ns]"))]
+        # One transform per row; built directly (same Arrow data as rr.Transform3D.columns, ~4x
+        # cheaper).
+        offsets = np.arange(frames + 1, dtype=np.int32)
+        for b, body in enumerate(self._body_names):
+            xyzw = quat[b][:, [1, 2, 3, 0]]  # MuJoCo (w, x, y, z) -> Rerun (x, y, z, w)
+            columns = [
+                rr.ComponentColumn(
+                    rr.Transform3D.descriptor_translation(), rr.components.Translation3DBatch(pos[b]), offsets=offsets
+                ),
+                rr.ComponentColumn(
+                    rr.Transform3D.descriptor_quaternion(), rr.components.RotationQuatBatch(xyzw), offsets=offsets
+                ),
+            ]
+            self._rec.send_columns(f"world/{body}", indexes=index, columns=columns)
+
+    # -- end ------------------------------------------------------------------------------------
+
+    def close(self) -> Path | None:
+        """Flush everything, close the sinks and move the file into place.
+
+        Returns the recording path (``None`` without a file). Safe to call twice.
+        """
+        if self._closed:
+            return self._path
+        self._closed = True
+        if not self.enabled:
+            return None
+        if self._columns is None:
+            # Nothing was sent: still attach the sinks so the file is a valid empty recording.
+            self._start(())
+        try:
+            self._rec.flush(timeout_sec=self.flush_timeout)
+        except RuntimeError as exc:
+            # A viewer that went away must not cost the run its file: note it and carry on.
+            self.stream_error = str(exc)
+            warnings.warn(f"Rerun stream failed, the recording file is still written: {exc}", stacklevel=2)
+        finally:
+            self._rec.disconnect()  # closes the file sink, writing its footer
+        if self._partial is not None and self._path is not None:
+            os.replace(self._partial, self._path)
+        return self._path
+
+    def __enter__(self) -> RerunSink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
