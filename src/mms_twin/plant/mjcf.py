@@ -1,0 +1,198 @@
+"""Gear-train geometry -> MuJoCo model (MjSpec), the generator of ``models/mms4.xml``.
+
+Layout (DESIGN.md contract): the load gear at the origin on hinge ``load`` (axis +z); four pinions
+at azimuth 0°, 90°, 180°, 270° at the standard centre distance, each on its own hinge
+``motor1..motor4`` with axis -z, so that a positive motor angle turns the load positively
+(external gears counter-rotate) and theta_i = motor_angle_i / n is directly comparable with
+load_angle. Torque actuators ``motor1..motor4`` act on the motor hinges (motor side, N·m, gear 1,
+unlimited: the plant clips). ``<custom>`` numerics: ``gear_ratio`` (n) and ``backlash`` (total
+load-side free play 2*alpha, rad).
+
+Assembly: at all-zero joint angles every pinion tooth that faces the load sits in the middle of
+its load gap (see :meth:`GearTrainSpec.tooth_angles`), so the backlash coordinate
+z_i = motor_angle_i / n - load_angle is zero mid-gap and |z_i| <= alpha is the free band.
+
+Collision: every tooth is one convex mesh geom (the extruded involute outline of
+:meth:`GearTrainSpec.tooth_profile`); load teeth have contype 1 / conaffinity 2, pinion teeth
+contype 2 / conaffinity 1, so pinions collide with the load gear only. Hubs and shafts are visual
+(group 1, no collision). Solver settings are DESIGN.md's prototype findings, kept by the tests:
+PGS, implicitfast, solref time constant = contact_timeconst_factor × timestep (Newton let teeth
+pass through each other in the prototype).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from mms_twin import LOAD_NAME, MOTOR_NAMES
+from mms_twin.plant.geometry import GearTrainSpec
+
+DEFAULT_MODEL_PATH: Path = Path(__file__).resolve().parents[3] / "models" / "mms4.xml"
+"""The committed default model, ``models/mms4.xml`` in the repository (may be absent in an
+installed package: use :func:`build_model`, which needs no file)."""
+
+LOAD_BODY = "load_gear"
+PINION_BODIES: tuple[str, ...] = tuple(f"pinion{i + 1}" for i in range(len(MOTOR_NAMES)))
+LOAD_CONTYPE, LOAD_CONAFFINITY = 1, 2
+PINION_CONTYPE, PINION_CONAFFINITY = 2, 1
+_STEEL = 7850.0  # kg/m^3, only for the (irrelevant to hinges) body masses
+
+
+def tooth_geom_name(body: str, k: int) -> str:
+    """Name of tooth ``k`` of ``body`` ("load_gear" or "pinionI"), e.g. ``pinion2_tooth07``."""
+    return f"{body}_tooth{k:02d}"
+
+
+def _tooth_mesh_vertices(geometry: GearTrainSpec, side: str) -> list[float]:
+    """Extruded tooth outline, flat list of xyz (m), z = ±face_width/2."""
+    outline = geometry.tooth_profile(side)
+    half = 0.5 * geometry.face_width
+    verts = [(x, y, z) for z in (-half, half) for x, y in outline]
+    return [float(round(c, 9)) for v in verts for c in v]
+
+
+def _quat_z(angle: float) -> list[float]:
+    return [math.cos(0.5 * angle), 0.0, 0.0, math.sin(0.5 * angle)]
+
+
+def _set_inertia(body: mujoco.MjsBody, inertia: float) -> None:
+    """Explicit inertial on the hinge axis with polar inertia ``inertia``, kg·m².
+
+    Only the polar component enters the hinge dynamics; the others satisfy the triangle
+    inequality MuJoCo checks, and the mass (1 kg) plays no role on a fixed axis. ``ipos`` must
+    be set explicitly: left unset (NaN) the XML writer emits the body position instead."""
+    body.explicitinertial = True
+    body.mass = 1.0
+    body.ipos = [0.0, 0.0, 0.0]
+    body.iquat = [1.0, 0.0, 0.0, 0.0]
+    body.inertia = [0.6 * inertia, 0.6 * inertia, inertia]
+
+
+def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
+    """The gear train as an :class:`mujoco.MjSpec` (uncompiled)."""
+    g = geometry
+    spec = mujoco.MjSpec()
+    spec.modelname = "mms4"
+    spec.compiler.degree = False
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+    opt = spec.option
+    opt.timestep = g.physics_timestep
+    opt.solver = mujoco.mjtSolver.mjSOL_PGS
+    opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    # One contact per tooth pair: the teeth are prisms along the hinge axes, so where along the
+    # face width the contact sits does not change the hinge dynamics, and fewer redundant
+    # contacts make PGS faster and the mesh force less noisy (measured, see DESIGN notes).
+    opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD
+    opt.gravity = [0.0, 0.0, 0.0]  # axes vertical through the centres of mass: no gravity torque
+    spec.visual.global_.offwidth = 1280
+    spec.stat.center = [0.0, 0.0, 0.0]
+    spec.stat.extent = 0.5
+
+    spec.add_numeric(name="gear_ratio", data=[g.gear_ratio])
+    spec.add_numeric(name="backlash", data=[g.backlash_angle])
+
+    spec.add_material(name="load_steel", rgba=[0.55, 0.58, 0.62, 1.0])
+    spec.add_material(name="pinion_steel", rgba=[0.80, 0.55, 0.20, 1.0])
+    spec.add_material(name="hub", rgba=[0.30, 0.32, 0.35, 1.0])
+    spec.add_mesh(name="load_tooth", uservert=_tooth_mesh_vertices(g, "load"))
+    spec.add_mesh(name="pinion_tooth", uservert=_tooth_mesh_vertices(g, "pinion"))
+
+    world = spec.worldbody
+    world.add_light(name="top_light", pos=[0.0, 0.0, 1.5], dir=[0.0, 0.0, -1.0])
+    world.add_camera(name="top", pos=[0.0, 0.0, 1.4], quat=[1.0, 0.0, 0.0, 0.0])
+
+    condim = 3 if g.tooth_friction > 0 else 1
+    contact = dict(
+        condim=condim,
+        friction=[g.tooth_friction, 0.005, 0.0001],
+        solref=[g.contact_timeconst, g.contact_dampratio],
+        solimp=list(g.contact_solimp),
+        margin=g.contact_margin,
+        density=0.0,
+    )
+
+    def add_gear(body: mujoco.MjsBody, side: str, angles: np.ndarray, contype: int, conaff: int,
+                 material: str) -> None:
+        body.add_geom(
+            name=f"{body.name}_hub", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+            size=[g.root_radius(side), 0.5 * g.face_width * 0.98, 0.0],
+            contype=0, conaffinity=0, group=1, material="hub", density=0.0,
+        )  # fmt: skip
+        for k, angle in enumerate(angles):
+            body.add_geom(
+                name=tooth_geom_name(body.name, k), type=mujoco.mjtGeom.mjGEOM_MESH,
+                meshname=f"{side}_tooth", quat=_quat_z(float(angle)),
+                contype=contype, conaffinity=conaff, group=0, material=material, **contact,
+            )  # fmt: skip
+
+    load = world.add_body(name=LOAD_BODY, pos=[0.0, 0.0, 0.0])
+    _set_inertia(load, g.load_inertia)
+    load.add_joint(
+        name=LOAD_NAME, type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0.0, 0.0, 1.0],
+        damping=g.load_damping,
+    )  # fmt: skip
+    add_gear(load, "load", g.tooth_angles("load"), LOAD_CONTYPE, LOAD_CONAFFINITY, "load_steel")
+
+    for i, (motor, body_name) in enumerate(zip(MOTOR_NAMES, PINION_BODIES, strict=True)):
+        azimuth = g.pinion_azimuth(i)
+        centre = [g.centre_distance * math.cos(azimuth), g.centre_distance * math.sin(azimuth), 0.0]
+        pinion = world.add_body(name=body_name, pos=centre)
+        _set_inertia(pinion, g.motor_inertia)
+        # Axis -z: a positive motor angle turns the pinion clockwise and the load anticlockwise.
+        pinion.add_joint(
+            name=motor, type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0.0, 0.0, -1.0],
+            damping=g.motor_damping,
+        )  # fmt: skip
+        # Tooth angles are measured about +z in the body frame (the body is not rotated).
+        add_gear(pinion, "pinion", g.tooth_angles("pinion", i), PINION_CONTYPE,
+                 PINION_CONAFFINITY, "pinion_steel")  # fmt: skip
+        pinion.add_geom(
+            name=f"{body_name}_shaft", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+            size=[0.012, 0.06, 0.0], pos=[0.0, 0.0, -0.06], contype=0, conaffinity=0, group=1,
+            material="hub", density=0.0,
+        )  # fmt: skip
+        # A marker on the pinion so its rotation is visible in the viewer.
+        pinion.add_geom(
+            name=f"{body_name}_marker", type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.5 * g.root_radius("pinion"), 0.003, 0.002],
+            pos=[0.5 * g.root_radius("pinion") * math.cos(azimuth + math.pi),
+                 0.5 * g.root_radius("pinion") * math.sin(azimuth + math.pi),
+                 0.5 * g.face_width],
+            quat=_quat_z(azimuth), contype=0, conaffinity=0, group=1, rgba=[0.9, 0.1, 0.1, 1],
+            density=0.0,
+        )  # fmt: skip
+        act = spec.add_actuator(name=motor, target=motor, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act.gainprm[0] = 1.0
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+    load.add_geom(
+        name=f"{LOAD_BODY}_marker", type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[0.1, 0.004, 0.002], pos=[0.1, 0.0, 0.5 * g.face_width], contype=0, conaffinity=0,
+        group=1, rgba=[0.9, 0.1, 0.1, 1], density=0.0,
+    )  # fmt: skip
+    return spec
+
+
+def build_model(geometry: GearTrainSpec | None = None) -> mujoco.MjModel:
+    """Compile the gear train for ``geometry`` (default rig if None)."""
+    return build_spec(GearTrainSpec() if geometry is None else geometry).compile()
+
+
+def to_xml(geometry: GearTrainSpec | None = None) -> str:
+    """MJCF text of the gear train (``models/mms4.xml`` is ``to_xml(GearTrainSpec())``)."""
+    spec = build_spec(GearTrainSpec() if geometry is None else geometry)
+    header = (
+        "<!-- Generated by mms_twin.plant.mjcf.to_xml(GearTrainSpec()); do not edit by hand. "
+        "Regenerate with `mms-twin model export`. -->\n"
+    )
+    return header + spec.to_xml()
+
+
+@functools.cache
+def default_xml() -> str:
+    """Cached :func:`to_xml` of the default rig."""
+    return to_xml(GearTrainSpec())
