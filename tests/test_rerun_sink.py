@@ -21,22 +21,22 @@ from mms_twin.io.trace import TraceBuffer, standard_columns  # noqa: E402
 ALPHA = 1.2e-3
 T = 1e-3
 
-# Five hinge bodies named as in models/mms4.xml; the load carries a mesh "tooth" offset from its
-# axis so the body-frame export of mesh geoms is checked.
+# Five hinge joints named as in models/mms4.xml (whose bodies have other names, as there); the load
+# carries a mesh "tooth" off its axis so the body-frame export of mesh geoms is checked.
 TEST_XML = """
 <mujoco>
   <asset><mesh name="tooth" vertex="0 0 0  0.01 0 0  0 0.01 0  0 0 0.01"/></asset>
   <worldbody>
-    <body name="load"><joint name="load" type="hinge" axis="0 0 1"/>
+    <body name="load_gear"><joint name="load" type="hinge" axis="0 0 1"/>
       <geom type="cylinder" size="0.25 0.01"/>
       <geom type="mesh" mesh="tooth" pos="0.25 0 0"/></body>
-    <body name="motor1" pos="0.3 0 0"><joint name="motor1" type="hinge" axis="0 0 1"/>
+    <body name="pinion1" pos="0.3 0 0"><joint name="motor1" type="hinge" axis="0 0 1"/>
       <geom type="box" size="0.05 0.01 0.01"/></body>
-    <body name="motor2" pos="-0.3 0 0"><joint name="motor2" type="hinge" axis="0 0 1"/>
+    <body name="pinion2" pos="-0.3 0 0"><joint name="motor2" type="hinge" axis="0 0 1"/>
       <geom type="box" size="0.05 0.01 0.01"/></body>
-    <body name="motor3" pos="0 0.3 0"><joint name="motor3" type="hinge" axis="0 0 1"/>
+    <body name="pinion3" pos="0 0.3 0"><joint name="motor3" type="hinge" axis="0 0 1"/>
       <geom type="box" size="0.05 0.01 0.01"/></body>
-    <body name="motor4" pos="0 -0.3 0"><joint name="motor4" type="hinge" axis="0 0 1"/>
+    <body name="pinion4" pos="0 -0.3 0"><joint name="motor4" type="hinge" axis="0 0 1"/>
       <geom type="box" size="0.05 0.01 0.01"/></body>
   </worldbody>
 </mujoco>
@@ -159,13 +159,13 @@ def test_static_meshes_logged_once_per_body(recording):
 
 
 def test_body_meshes_are_in_the_body_frame(model):
-    meshes = body_meshes(model, ["load", "motor1"])
-    verts, faces, colors = meshes["load"]
+    meshes = body_meshes(model, ["load_gear", "pinion1"])
+    verts, faces, colors = meshes["load_gear"]
     tooth = np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01]]) + [0.25, 0, 0]
     for v in tooth:  # MuJoCo recentres the mesh; the export must undo that
         assert np.min(np.linalg.norm(verts - v, axis=1)) < 1e-9
     assert faces.max() < len(verts) and colors.shape == (len(verts), 4)
-    box = meshes["motor1"][0]
+    box = meshes["pinion1"][0]
     np.testing.assert_allclose(box.max(axis=0), [0.05, 0.01, 0.01])
 
 
@@ -223,7 +223,7 @@ def test_invalid_arguments_rejected(tmp_path):
             recording_path=tmp_path / "x.rrd",
             backlash_half_width=ALPHA,
             model=mujoco.MjModel.from_xml_string(TEST_XML),
-            body_names=("load", "motor9"),
+            joint_names=("load", "motor9"),
         )
 
 

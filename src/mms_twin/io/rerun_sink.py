@@ -13,8 +13,8 @@ Entities (timeline ``sim_time``, a duration in s)::
     backlash           z_1..z_4, +alpha, -alpha                                 rad, load side
     ctrl/<name>        each controller signal (``ctrl.<name>`` columns)
     state/...          velocities, motor angles, mesh torques, penetration
-    world/<body>       static Mesh3D per body (its visual geoms merged) + Transform3D at
-                       display rate, bodies ``load``, ``motor1``..``motor4``
+    world/<joint>      static Mesh3D of the joint's body (its visual geoms merged) + Transform3D
+                       at display rate, for joints ``load``, ``motor1``..``motor4``
 
 A run ends with :meth:`RerunSink.close`; until then the file is ``.<name>.partial`` next to the
 target, so an interrupted run never leaves a ``recording.rrd`` that looks whole.
@@ -38,12 +38,13 @@ from mms_twin.io.trace import CTRL_PREFIX, motor_columns
 if TYPE_CHECKING:
     import mujoco
 
-__all__ = ["TIMELINE", "RerunSink", "body_meshes", "wesn_signal_columns"]
+__all__ = ["JOINT_NAMES", "TIMELINE", "RerunSink", "body_meshes", "wesn_signal_columns"]
 
 TIMELINE = "sim_time"
 """Name of the Rerun timeline (a duration, s of simulated time)."""
 
-BODY_NAMES: tuple[str, ...] = (LOAD_NAME, *MOTOR_NAMES)
+JOINT_NAMES: tuple[str, ...] = (LOAD_NAME, *MOTOR_NAMES)
+"""Hinge joints posed in the 3D view (DESIGN.md contract); each one's body is drawn."""
 
 # Motor colours shared by every per-motor plot and the 3D pinions (tab10-like, RGB).
 MOTOR_COLORS: tuple[tuple[int, int, int], ...] = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40))
@@ -157,7 +158,10 @@ def body_meshes(
                 continue
             # Geom frame -> body frame (MuJoCo already folds the mesh offset into geom_pos/quat).
             verts = verts @ _quat_to_matrix(model.geom_quat[g]).T + model.geom_pos[g]
-            rgba = np.clip(np.asarray(model.geom_rgba[g]) * 255.0, 0, 255).astype(np.uint8)
+            # A geom with a material is drawn in the material's colour (as MuJoCo's viewer does).
+            mat = model.geom_matid[g]
+            rgba_f = model.mat_rgba[mat] if mat >= 0 else model.geom_rgba[g]
+            rgba = np.clip(np.asarray(rgba_f) * 255.0, 0, 255).astype(np.uint8)
             verts_all.append(verts)
             faces_all.append(faces + offset)
             colors_all.append(np.broadcast_to(rgba, (len(verts), 4)))
@@ -184,8 +188,9 @@ class RerunSink:
         alpha, rad, load side: drawn as ±alpha lines around z_i.
     model : mujoco.MjModel or None, optional
         The twin's model, for the 3D view; ``None`` leaves the view out.
-    body_names : sequence of str, optional
-        Bodies to draw; each has a hinge joint of the same name (DESIGN.md contract).
+    joint_names : sequence of str, optional
+        Hinge joints whose bodies are drawn and posed (default ``load``, ``motor1``..``motor4``,
+        the DESIGN.md contract); entity ``world/<joint>`` holds that joint's body.
     display_rate : float, optional
         Hz, rate of the 3D poses sent by :meth:`send_chunk` (default 30).
     recording_id : str or None, optional
@@ -209,7 +214,7 @@ class RerunSink:
         connect_url: str | None = None,
         backlash_half_width: float,
         model: mujoco.MjModel | None = None,
-        body_names: Sequence[str] = BODY_NAMES,
+        joint_names: Sequence[str] = JOINT_NAMES,
         display_rate: float = 30.0,
         recording_id: str | None = None,
         spawn_port: int = 9876,
@@ -224,7 +229,8 @@ class RerunSink:
         self._alpha = float(backlash_half_width)
         self._display_period = 1.0 / display_rate
         self._last_bucket = np.iinfo(np.int64).min
-        self._body_names = tuple(body_names)
+        self._joint_names = tuple(joint_names)
+        self._body_ids: list[int] = []
         self._model = model
         self._data = None
         self._qpos_adr: dict[str, int] = {}
@@ -266,12 +272,16 @@ class RerunSink:
         import mujoco
 
         self._data = mujoco.MjData(model)
-        for name in self._body_names:
+        body_names = []
+        for name in self._joint_names:
             j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
             if j < 0:
-                raise ValueError(f"rerun.model has no joint named {name!r} (bodies are posed by their joint)")
+                raise ValueError(f"rerun.model has no joint named {name!r}")
             self._qpos_adr[name] = int(model.jnt_qposadr[j])
-        self._meshes = body_meshes(model, self._body_names)
+            self._body_ids.append(int(model.jnt_bodyid[j]))
+            body_names.append(model.body(int(model.jnt_bodyid[j])).name)
+        meshes = body_meshes(model, body_names)
+        self._meshes = {joint: meshes[body] for joint, body in zip(self._joint_names, body_names) if body in meshes}
 
     def _start(self, columns: Sequence[str]) -> None:
         """Attach sinks with the blueprint, then log the static data."""
@@ -299,12 +309,14 @@ class RerunSink:
         if self._model is not None:
             rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
             palette = {LOAD_NAME: LOAD_COLOR, **dict(zip(MOTOR_NAMES, MOTOR_COLORS))}
-            for body, (verts, faces, colors) in self._meshes.items():
+            for joint, (verts, faces, colors) in self._meshes.items():
                 if np.all(colors == np.array([127, 127, 127, 255], dtype=np.uint8)):
                     # The model kept MuJoCo's default grey: colour pinions like their plots.
-                    colors = np.broadcast_to((*palette.get(body, LOAD_COLOR), 255), colors.shape)
-                rec.log(f"world/{body}", rr.Mesh3D(
+                    colors = np.broadcast_to((*palette.get(joint, LOAD_COLOR), 255), colors.shape)
+                rec.log(f"world/{joint}", rr.Mesh3D(
                     vertex_positions=verts, triangle_indices=faces, vertex_colors=colors,
+                    # MuJoCo does not promise a winding order for hull faces: draw both sides.
+                    face_rendering=rr.components.MeshFaceRendering.DoubleSided,
                 ), static=True)  # fmt: skip
 
     def blueprint(self, columns: Sequence[str]) -> Any:
@@ -414,9 +426,10 @@ class RerunSink:
             due = self._display_ticks(time)
             if due.size:
                 angles = {}
-                for body in self._body_names:
-                    column = "load_angle" if body == LOAD_NAME else f"{body}_angle"
-                    angles[body] = cols[column][due]
+                for joint in self._joint_names:
+                    column = "load_angle" if joint == LOAD_NAME else f"{joint}_angle"
+                    if column in cols:
+                        angles[joint] = cols[column][due]
                 self.send_poses(time[due], angles)
 
     def _display_ticks(self, time: npt.NDArray[np.float64]) -> npt.NDArray[np.intp]:
@@ -444,7 +457,7 @@ class RerunSink:
         rr = self._rr
         times = np.asarray(times, dtype=np.float64)
         model, data = self._model, self._data
-        body_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in self._body_names]
+        body_ids = self._body_ids
         frames = times.size
         pos = np.empty((len(body_ids), frames, 3))
         quat = np.empty((len(body_ids), frames, 4))
@@ -460,7 +473,7 @@ class RerunSink:
         # One transform per row; built directly (same Arrow data as rr.Transform3D.columns, ~4x
         # cheaper).
         offsets = np.arange(frames + 1, dtype=np.int32)
-        for b, body in enumerate(self._body_names):
+        for b, joint in enumerate(self._joint_names):
             xyzw = quat[b][:, [1, 2, 3, 0]]  # MuJoCo (w, x, y, z) -> Rerun (x, y, z, w)
             columns = [
                 rr.ComponentColumn(
@@ -470,7 +483,7 @@ class RerunSink:
                     rr.Transform3D.descriptor_quaternion(), rr.components.RotationQuatBatch(xyzw), offsets=offsets
                 ),
             ]
-            self._rec.send_columns(f"world/{body}", indexes=index, columns=columns)
+            self._rec.send_columns(f"world/{joint}", indexes=index, columns=columns)
 
     # -- end ------------------------------------------------------------------------------------
 
