@@ -1,0 +1,119 @@
+"""Cost of one controller tick on synthetic measurements, for ``mms-twin bench``.
+
+Not a test: wall-clock numbers depend on the machine; tests never assert them.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+
+import numpy as np
+
+from mms_twin.control.base import DesignModel, Measurement, Reference
+from mms_twin.control.registry import make_controller
+
+DEFAULT_DESIGN = DesignModel(
+    gear_ratio=5.0,
+    motor_inertia=0.05,
+    load_inertia=1.0,
+    mesh_stiffness=1.0e6,
+    mesh_damping=50.0,
+    backlash_half_width=1.0e-3,
+    torque_limit=5.0,
+)
+"""The twin's default numbers (DESIGN.md), load-referred."""
+
+
+def synthetic_inputs(
+    n_ticks: int, *, design: DesignModel, control_period: float
+) -> list[tuple[Measurement, Reference]]:
+    """Measurements of a load tracking 0.5·sin(πt/2) with motors alternating flanks.
+
+    Angles are quantised like 2^17 (motor) and 2^20 (load) count encoders so the filters see
+    realistic steps; nothing is physically consistent beyond that.
+
+    Parameters
+    ----------
+    n_ticks : int
+        Number of ticks, >= 1.
+    design : DesignModel
+        Gear ratio and backlash used to place the motors.
+    control_period : float
+        s.
+    """
+    q_motor = 2 * math.pi / 2**17
+    q_load = 2 * math.pi / 2**20
+    n = design.gear_ratio
+    alpha = design.backlash_half_width
+    out = []
+    w = math.pi / 2
+    for k in range(n_ticks):
+        t = k * control_period
+        y = 0.5 * math.sin(w * t)
+        dy = 0.5 * w * math.cos(w * t)
+        load = round((y - 1e-4 * math.sin(3 * t)) / q_load) * q_load
+        flank = alpha if math.cos(w * t) >= 0 else -alpha
+        motors = np.round((load + flank + 1e-5 * np.arange(4)) * n / q_motor) * q_motor
+        out.append(
+            (
+                Measurement(
+                    time=t,
+                    motor_angles=motors,
+                    motor_velocities=np.full(4, dy * n),
+                    load_angle=load,
+                    load_velocity=dy,
+                ),
+                Reference(angle=y, velocity=dy, acceleration=-0.5 * w * w * math.sin(w * t)),
+            )
+        )
+    return out
+
+
+def tick_cost(
+    name: str,
+    n_ticks: int = 5000,
+    *,
+    params: object | Mapping[str, object] | None = None,
+    design: DesignModel = DEFAULT_DESIGN,
+    control_period: float = 1.0e-3,
+    seed: int = 0,
+) -> float:
+    """Mean wall time of one ``step`` of controller ``name``, s per tick.
+
+    Builds the controller, runs one warm-up pass (numba compilation, caches), resets it and
+    times ``n_ticks`` steps over pre-built synthetic inputs (:func:`synthetic_inputs`).
+
+    Parameters
+    ----------
+    name : str
+        Controller name (registry).
+    n_ticks : int
+        Timed ticks, >= 1.
+    params : dataclass, mapping or None
+        Controller parameters (None: defaults).
+    design : DesignModel
+        Nominal plant.
+    control_period : float
+        s.
+    seed : int
+        Seed of the controller's generator.
+    """
+    if not n_ticks >= 1:
+        raise ValueError(f"n_ticks must be >= 1, got {n_ticks}")
+    controller = make_controller(
+        name, params, design=design, control_period=control_period, rng=np.random.default_rng(seed)
+    )
+    inputs = synthetic_inputs(n_ticks, design=design, control_period=control_period)
+    for m, r in inputs[: min(200, n_ticks)]:
+        controller.step(m, r)
+    controller.reset()
+    step = controller.step
+    start = time.perf_counter()
+    for m, r in inputs:
+        step(m, r)
+    return (time.perf_counter() - start) / n_ticks
+
+
+__all__ = ["DEFAULT_DESIGN", "synthetic_inputs", "tick_cost"]

@@ -1,0 +1,280 @@
+"""Continuous hybrid differentiator (CHD), METHOD.md §2, vectorised over channels.
+
+Equations
+---------
+Input v(t), outputs x1 ≈ v and x2 ≈ dv/dt (X. Wang & H. Lin, continuous hybrid / finite-time
+convergent differentiator, as used by Wang, Ren et al. 2016 in place of DSC's first-order filter)::
+
+    dx1/dt = x2
+    ε²·dx2/dt = −a1·(x1 − v) − a2·|x1 − v|^p·sign(x1 − v) − b1·ε·x2 − b2·|ε·x2|^q·sign(x2)
+
+with a1, a2, b1, b2 > 0, 0 < p < 1, q = 2p/(1 + p). The linear terms give exponential
+convergence far from the input (natural frequency √a1/ε, damping ratio b1/(2√a1)); the power
+terms give finite-time convergence near it, and shrink the lag of a moving input below the
+linear part's b1·ε/a1.
+
+Discretisation (ours: why)
+--------------------------
+The system is stiff (rate ~√a1/ε, and the power terms have unbounded slope at zero error, so
+explicit Euler chatters near convergence). Each control period is split into ``n_substeps``
+linearly implicit (semi-implicit) Euler steps of length h: the power terms are written as
+secant gains, a2·|d|^p·sign(d) = g1·d with g1 = a2·|d|^(p−1) and b2·|ε·x2|^q·sign(x2) =
+g2·ε·x2 with g2 = b2·|ε·x2|^(q−1), frozen at the start of the sub-step, and the resulting
+linear system is stepped with backward Euler::
+
+    A = (a1 + g1)/ε²,  B = (b1 + g2)/ε,   d = x1 − v
+    x2⁺ = (x2 − h·A·d) / (1 + h·B + h²·A)
+    x1⁺ = x1 + h·x2⁺
+
+For A, B ≥ 0 this is unconditionally stable and chatter-free (implicit discretisation removes
+the numerical chattering of homogeneous differentiators: Acary & Brogliato 2010, Polyakov et al.
+2019). Secant gains are capped at ``_GAIN_CAP`` so d = 0 stays finite. The input is linearly
+interpolated between the previous and the current sample over the sub-steps (first-order hold
+of the past samples), so a ramp is followed with no staircase ripple.
+
+Units: whatever the input's (rad for angles, rad/s for velocities); x2 has the input's unit per
+second. The power terms are not scale-invariant: the default gains suit signals of order
+1e-3..1 in SI units.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import numpy.typing as npt
+from numba import njit
+from pydantic import ConfigDict
+
+_GAIN_CAP = 1.0e12  # cap on the secant gains at zero error, keeps the update finite
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class CHDParams:
+    """Parameters of the continuous hybrid differentiator (METHOD.md §2).
+
+    Attributes
+    ----------
+    epsilon : float
+        ε, s, > 0: time scale. Smaller is faster and noisier; METHOD §4 suggests 3–5 ms so
+        the differentiator is ≥ 5× faster than the loop it feeds.
+    a1 : float
+        Linear position gain, > 0 (natural frequency √a1/ε).
+    a2 : float
+        Power-law position gain, > 0.
+    b1 : float
+        Linear velocity gain, > 0 (damping ratio of the linear part b1/(2√a1)).
+    b2 : float
+        Power-law velocity gain, > 0.
+    p : float
+        Position exponent, 0 < p < 1; the velocity exponent is q = 2p/(1+p).
+    n_substeps : int
+        Semi-implicit Euler sub-steps per control period, >= 1.
+    """
+
+    __pydantic_config__ = ConfigDict(extra="forbid")
+
+    epsilon: float = 4.0e-3
+    a1: float = 1.0
+    a2: float = 1.0
+    b1: float = 2.0
+    b2: float = 1.0
+    p: float = 0.5
+    n_substeps: int = 4
+
+    def __post_init__(self) -> None:
+        for name in ("epsilon", "a1", "a2", "b1", "b2"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"chd.{name} must be > 0, got {value}")
+        if not 0 < self.p < 1:
+            raise ValueError(f"chd.p must be in (0, 1), got {self.p}")
+        if not self.n_substeps >= 1:
+            raise ValueError(f"chd.n_substeps must be >= 1, got {self.n_substeps}")
+
+    @property
+    def q(self) -> float:
+        """Velocity exponent q = 2p/(1 + p) (METHOD.md §2)."""
+        return 2.0 * self.p / (1.0 + self.p)
+
+    @property
+    def linear_lag(self) -> float:
+        """Low-frequency delay of the linear part alone, b1·ε/a1, s (a2 = b2 = 0)."""
+        return self.b1 * self.epsilon / self.a1
+
+
+@njit(cache=True)
+def chd_advance(
+    x1: float,
+    x2: float,
+    v_prev: float,
+    v: float,
+    period: float,
+    n_sub: int,
+    eps: float,
+    a1: float,
+    a2: float,
+    b1: float,
+    b2: float,
+    p: float,
+    q: float,
+) -> tuple[float, float]:
+    """Advance one CHD channel over one control period (module notes: semi-implicit Euler).
+
+    Parameters
+    ----------
+    x1, x2 : float
+        State at the start of the period: value estimate and derivative estimate.
+    v_prev, v : float
+        Input at the previous and at the current tick; interpolated linearly in between.
+    period : float
+        Control period, s.
+    n_sub : int
+        Sub-steps.
+    eps, a1, a2, b1, b2, p, q : float
+        Gains of METHOD.md §2 (see :class:`CHDParams`).
+
+    Returns
+    -------
+    x1, x2 : float
+        State at the end of the period.
+    """
+    h = period / n_sub
+    inv_eps2 = 1.0 / (eps * eps)
+    for j in range(n_sub):
+        vj = v_prev + (v - v_prev) * (j + 1) / n_sub
+        d = x1 - vj
+        ad = abs(d)
+        aw = abs(eps * x2)
+        g1 = a2 * ad ** (p - 1.0) if ad > 0.0 else _GAIN_CAP
+        g2 = b2 * aw ** (q - 1.0) if aw > 0.0 else _GAIN_CAP
+        if g1 > _GAIN_CAP:
+            g1 = _GAIN_CAP
+        if g2 > _GAIN_CAP:
+            g2 = _GAIN_CAP
+        big_a = (a1 + g1) * inv_eps2
+        big_b = (b1 + g2) / eps
+        x2 = (x2 - h * big_a * d) / (1.0 + h * big_b + h * h * big_a)
+        x1 = x1 + h * x2
+    return x1, x2
+
+
+@njit(cache=True)
+def _chd_advance_many(
+    x1: npt.NDArray[np.float64],
+    x2: npt.NDArray[np.float64],
+    v_prev: npt.NDArray[np.float64],
+    v: npt.NDArray[np.float64],
+    period: float,
+    n_sub: int,
+    eps: float,
+    a1: float,
+    a2: float,
+    b1: float,
+    b2: float,
+    p: float,
+    q: float,
+) -> None:
+    for i in range(x1.shape[0]):
+        x1[i], x2[i] = chd_advance(
+            x1[i], x2[i], v_prev[i], v[i], period, n_sub, eps, a1, a2, b1, b2, p, q
+        )
+        v_prev[i] = v[i]
+
+
+class ContinuousHybridDifferentiator:
+    """Bank of ``n_channels`` independent CHDs sharing one set of gains.
+
+    The first update after construction or :meth:`reset` starts each channel at rest on its
+    input (x1 = v, x2 = 0) and returns that; later updates advance one control period.
+
+    Parameters
+    ----------
+    params : CHDParams
+        Gains and sub-steps.
+    period : float
+        Control period, s, > 0.
+    n_channels : int
+        Number of independent channels, >= 1.
+    """
+
+    kind = "chd"
+
+    def __init__(self, params: CHDParams, *, period: float, n_channels: int = 1) -> None:
+        if not period > 0:
+            raise ValueError(f"chd period must be > 0, got {period}")
+        if not n_channels >= 1:
+            raise ValueError(f"chd n_channels must be >= 1, got {n_channels}")
+        self.params = params
+        self.period = float(period)
+        self.n_channels = int(n_channels)
+        # Plain tuple of floats for the scalar hot path (no attribute look-ups per call).
+        self._gains = (
+            self.period,
+            params.n_substeps,
+            params.epsilon,
+            params.a1,
+            params.a2,
+            params.b1,
+            params.b2,
+            params.p,
+            params.q,
+        )
+        self._x1 = np.zeros(self.n_channels)
+        self._x2 = np.zeros(self.n_channels)
+        self._v_prev = np.zeros(self.n_channels)
+        self._started = [False] * self.n_channels
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the state: the next update restarts every channel at rest on its input."""
+        self._x1[:] = 0.0
+        self._x2[:] = 0.0
+        self._v_prev[:] = 0.0
+        self._started = [False] * self.n_channels
+
+    @property
+    def value(self) -> npt.NDArray[np.float64]:
+        """x1 of every channel (copy), shape (n_channels,)."""
+        return self._x1.copy()
+
+    @property
+    def derivative(self) -> npt.NDArray[np.float64]:
+        """x2 of every channel (copy), shape (n_channels,), input unit per second."""
+        return self._x2.copy()
+
+    def update(
+        self, values: npt.ArrayLike
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Feed the current input of every channel; return (x1, x2), each shape (n_channels,)."""
+        v = np.asarray(values, dtype=np.float64).reshape(self.n_channels)
+        for i in range(self.n_channels):
+            if not self._started[i]:
+                self._x1[i] = v[i]
+                self._x2[i] = 0.0
+                self._v_prev[i] = v[i]
+                self._started[i] = True
+        _chd_advance_many(self._x1, self._x2, self._v_prev, v, *self._gains)
+        return self._x1.copy(), self._x2.copy()
+
+    def update_channel(self, channel: int, value: float) -> tuple[float, float]:
+        """Feed one channel's current input (float); return its (x1, x2) as floats.
+
+        The scalar path the DSC chain uses: its three filters depend on each other within a
+        tick, so they are advanced one after the other.
+        """
+        if not self._started[channel]:
+            self._started[channel] = True
+            self._x1[channel] = value
+            self._x2[channel] = 0.0
+            self._v_prev[channel] = value
+        x1, x2 = chd_advance(
+            self._x1[channel], self._x2[channel], self._v_prev[channel], value, *self._gains
+        )
+        self._x1[channel] = x1
+        self._x2[channel] = x2
+        self._v_prev[channel] = value
+        return x1, x2
+
+
+__all__ = ["CHDParams", "ContinuousHybridDifferentiator", "chd_advance"]

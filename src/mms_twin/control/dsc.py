@@ -1,0 +1,462 @@
+"""The modified dynamic surface controller of METHOD.md §4, with its bias law of §5.
+
+One class, :class:`DynamicSurfaceController`, configured by a filter bank (CHD or first-order
+filter) and a bias law (none, constant, adaptive switching) gives the four DSC controllers of
+METHOD §6: ``dsc-fof``, ``dsc-chd``, ``dsc-chd-cbias`` and ``proposed``.
+
+Chain (load-referred: θ_i = φ_i/n, u_i = n·τ_i; N·m, rad, rad/s)
+----------------------------------------------------------------
+States x1 = θ_m, x2 = dθ_m/dt (load encoder), x3 = mean θ_i, x4 = mean dθ_i/dt (motor encoders),
+z_i = θ_i − θ_m. Reference y_d, ẏ_d. Filters F(·) return (value, derivative).
+
+1. e1 = x1 − y_d;  α1 = ẏ_d − k1·e1                                              [METHOD §4.1]
+2. (ᾱ1, dᾱ1) = F1(α1);  e2 = x2 − ᾱ1;  F̂_m = WESN_m(Z_m; e2)                      [§4.2, §3]
+   T* = J_m·(dᾱ1 − k2·e2 − e1) + F̂_m
+   T*_f = low-pass(T*, τ_s)     (flank choice and bias switching; ours, docs/method.md)
+   ω, β = bias(t, z, T*_f)                                                         [§5]
+   α2 = x1 + T*/(4k) + α·tanh(T*_f/T_s)·(1 − β)                                    [§4.2]
+3. (ᾱ2, dᾱ2) = F2(α2);  e3 = x3 − ᾱ2;  α3 = dᾱ2 − k3·e3 − e2                      [§4.3]
+   (−e2 is the backstepping cross term: it cancels the 4k·e2·e3 coupling in
+   V = ½J_m·e1² + ½J_m·e2² + 2k·e3² + 2k·e4²; ours, METHOD's "usual cross term")
+4. (ᾱ3, dᾱ3) = F3(α3);  e4 = x4 − ᾱ3;  F̂_i = WESN_i(Z_i; e4)                      [§4.4]
+   v = J·(dᾱ3 − k4·e4 − e3) + T̂ + F̂_i
+5. u_i = v + ω_i − k_s·(dθ_i/dt − x4);  τ_i = clip(u_i/n, ±τ_max)                  [§4.5]
+
+WESN inputs (ours): Z_m = clip((x2, ᾱ1)/v_s, −1, 1), Z_i = clip((x4, ᾱ3)/v_s, −1, 1), the
+measured and the desired velocity of the axis the network serves (friction is a function of
+velocity; the desired one adds the direction the controller is about to take).
+
+Mean mesh torque T̂ (ours, see docs/method.md): ``"measured"`` is METHOD's ¼·Σ[k·D_α(z_i) +
+c·ż_i·1(|z_i| ≥ α)] from measured z_i; ``"demand"`` is T*/4, the torque the load asked for (rigid
+train). On a stiff mesh the measured form multiplies an encoder count by k (1e6 N·m/rad × 1e-5 rad
+= 10 N·m of noise) and its mode (√(k/J) ≈ 4500 rad/s) is far beyond a 1 kHz loop, so ``"auto"``
+takes ``"measured"`` only while √(k/J)·T < ``mesh_mode_limit`` (default 1: the mesh mode is
+resolvable by the loop) and ``"demand"`` otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal, Protocol
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import ConfigDict
+
+from mms_twin.control.base import ControlOutput, DesignModel, Measurement, Reference
+from mms_twin.control.bias_torque import (
+    AdaptiveBiasParams,
+    AdaptiveBiasTorque,
+    ConstantBiasParams,
+    ConstantBiasTorque,
+)
+from mms_twin.control.chd import CHDParams, ContinuousHybridDifferentiator
+from mms_twin.control.fof import FirstOrderFilter, FOFParams
+from mms_twin.control.wesn import MotorWESNParams, WaveletEchoStateNetwork, WESNParams
+
+MeshTorqueEstimate = Literal["auto", "measured", "demand"]
+
+
+class FilterBank(Protocol):
+    """What the chain needs from its filters: CHD or first-order filter, 3 channels."""
+
+    kind: str
+
+    def reset(self) -> None: ...
+
+    def update_channel(self, channel: int, value: float) -> tuple[float, float]: ...
+
+
+class BiasLaw(Protocol):
+    """What the chain needs from a bias law (see :mod:`mms_twin.control.bias_torque`)."""
+
+    beta: float
+    preload: float
+    funnel_radius: float
+    funnel_clipped: float
+    active: bool
+
+    def reset(self) -> None: ...
+
+    def update(
+        self, time: float, z: npt.NDArray[np.float64], demand: float
+    ) -> npt.NDArray[np.float64]: ...
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class DSCParams:
+    """Parameters shared by every DSC variant (METHOD.md §4).
+
+    Attributes
+    ----------
+    k1 : float
+        Load position gain, 1/s, > 0.
+    k2 : float
+        Load velocity gain, 1/s, > 0.
+    k3 : float
+        Motor position (relative to ᾱ2) gain, 1/s, > 0.
+    k4 : float
+        Motor velocity gain, 1/s, > 0.
+    sign_smoothing : float
+        T_s, N·m, > 0: width of the smooth sign tanh(T*_f/T_s) that puts the motors on the
+        driving flank (α offset of α2).
+    sign_filter_time : float
+        τ_s, s, >= 0: time constant of the first-order low-pass T*_f of the demand used for the
+        flank choice and the bias switching (0: unfiltered).
+    mesh_torque_estimate : {"auto", "measured", "demand"}
+        Source of the mean mesh torque T̂ in step 4 (module notes).
+    mesh_mode_limit : float
+        ``"auto"`` uses ``"measured"`` while √(k/J)·T < this, > 0.
+    sync_gain : float
+        k_s, N·m·s/rad, >= 0: optional velocity synchronisation −k_s·(dθ_i/dt − x4).
+    wesn_load : WESNParams
+        WESN_m, approximates load friction and disturbance (adapted with e2).
+    wesn_motor : MotorWESNParams
+        WESN_i, approximates mean motor friction and disturbance (adapted with e4); off by
+        default (see :class:`~mms_twin.control.wesn.MotorWESNParams`).
+    """
+
+    __pydantic_config__ = ConfigDict(extra="forbid")
+
+    k1: float = 20.0
+    k2: float = 20.0
+    k3: float = 40.0
+    k4: float = 40.0
+    sign_smoothing: float = 0.5
+    sign_filter_time: float = 0.03
+    mesh_torque_estimate: MeshTorqueEstimate = "demand"
+    mesh_mode_limit: float = 1.0
+    sync_gain: float = 0.0
+    wesn_load: WESNParams = dataclasses.field(default_factory=WESNParams)
+    wesn_motor: MotorWESNParams = dataclasses.field(default_factory=MotorWESNParams)
+
+    def __post_init__(self) -> None:
+        if not self.sign_filter_time >= 0:
+            raise ValueError(f"dsc.sign_filter_time must be >= 0, got {self.sign_filter_time}")
+        for name in ("k1", "k2", "k3", "k4", "sign_smoothing", "mesh_mode_limit"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"dsc.{name} must be > 0, got {value}")
+        if not self.sync_gain >= 0:
+            raise ValueError(f"dsc.sync_gain must be >= 0, got {self.sync_gain}")
+        if self.mesh_torque_estimate not in ("auto", "measured", "demand"):
+            raise ValueError(
+                "dsc.mesh_torque_estimate must be one of ['auto', 'demand', 'measured'], "
+                f"got {self.mesh_torque_estimate!r}"
+            )
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class DSCFOFParams(DSCParams):
+    """``dsc-fof``: the chain with first-order filters, WESN on, no bias.
+
+    Attributes
+    ----------
+    fof : FOFParams
+        The three first-order filters (one time constant).
+    """
+
+    fof: FOFParams = dataclasses.field(default_factory=FOFParams)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class DSCCHDParams(DSCParams):
+    """``dsc-chd``: the chain with continuous hybrid differentiators, WESN on, no bias.
+
+    Attributes
+    ----------
+    chd : CHDParams
+        The three CHDs (one set of gains).
+    """
+
+    chd: CHDParams = dataclasses.field(default_factory=CHDParams)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class DSCCHDConstantBiasParams(DSCCHDParams):
+    """``dsc-chd-cbias``: ``dsc-chd`` plus a constant opposed-pair bias, always on.
+
+    Attributes
+    ----------
+    bias : ConstantBiasParams
+        T_b per motor.
+    """
+
+    bias: ConstantBiasParams = dataclasses.field(default_factory=ConstantBiasParams)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ProposedParams(DSCCHDParams):
+    """``proposed``: ``dsc-chd`` plus the adaptive switching PPF bias of METHOD.md §5.
+
+    Attributes
+    ----------
+    bias : AdaptiveBiasParams
+        Thresholds, gains and funnel of the bias law.
+    """
+
+    bias: AdaptiveBiasParams = dataclasses.field(default_factory=AdaptiveBiasParams)
+
+
+SIGNAL_NAMES: tuple[str, ...] = (
+    "e1",
+    "e2",
+    "e3",
+    "e4",
+    "alpha1",
+    "alpha1_filtered",
+    "alpha1_rate",
+    "alpha2",
+    "alpha2_filtered",
+    "alpha2_rate",
+    "alpha3",
+    "alpha3_filtered",
+    "alpha3_rate",
+    "demand_torque",
+    "mesh_torque_estimate",
+    "load_friction_estimate",
+    "motor_friction_estimate",
+    "wesn_load_weight_norm",
+    "wesn_motor_weight_norm",
+    "common_command",
+    "bias_activation",
+    "bias_active",
+    "bias_preload",
+    "bias_funnel_radius",
+    "bias_funnel_clipped",
+    "saturated",
+)
+"""Signals every DSC variant logs (load-referred units: rad, rad/s, N·m; flags 0/1)."""
+
+
+class DynamicSurfaceController:
+    """The chain of the module notes, with a filter bank and an optional bias law.
+
+    Parameters
+    ----------
+    name : str
+        Registry name (``"dsc-fof"``, ``"dsc-chd"``, ``"dsc-chd-cbias"``, ``"proposed"``).
+    params : DSCParams
+        Gains and WESN settings.
+    filters : FilterBank
+        Three-channel CHD or first-order filter bank (channels α1, α2, α3).
+    bias : BiasLaw or None
+        Bias law, or None for none (ω = 0, β = 0).
+    design : DesignModel
+        Nominal plant, load-referred.
+    control_period : float
+        T, s, > 0.
+    rng : numpy.random.Generator
+        Draws the two WESN reservoirs (load first, then motor), once.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        params: DSCParams,
+        *,
+        filters: FilterBank,
+        bias: BiasLaw | None,
+        design: DesignModel,
+        control_period: float,
+        rng: np.random.Generator,
+    ) -> None:
+        if not control_period > 0:
+            raise ValueError(f"control_period must be > 0, got {control_period}")
+        self.name = name
+        self.params = params
+        self.design = design
+        self.control_period = float(control_period)
+        self.filters = filters
+        self.bias = bias
+        self.signal_names = SIGNAL_NAMES
+        self.wesn_load = WaveletEchoStateNetwork(
+            params.wesn_load, n_inputs=2, period=control_period, rng=rng
+        )
+        self.wesn_motor = WaveletEchoStateNetwork(
+            params.wesn_motor, n_inputs=2, period=control_period, rng=rng
+        )
+        mode = params.mesh_torque_estimate
+        if mode == "auto":
+            mesh_mode = math.sqrt(design.mesh_stiffness / design.motor_inertia)
+            mode = "measured" if mesh_mode * control_period < params.mesh_mode_limit else "demand"
+        self.mesh_torque_mode: str = mode
+        self._sign_gain = (
+            1.0 if params.sign_filter_time <= 0
+            else 1.0 - math.exp(-control_period / params.sign_filter_time)
+        )
+        self._demand_lp: float | None = None
+        self._z_load = np.zeros(2)
+        self._z_motor = np.zeros(2)
+        self.reset()
+
+    def reset(self) -> None:
+        """Filters, WESN states and weights, and bias law back to their initial state."""
+        self.filters.reset()
+        self._demand_lp = None
+        self.wesn_load.reset()
+        self.wesn_motor.reset()
+        if self.bias is not None:
+            self.bias.reset()
+
+    def step(self, measurement: Measurement, reference: Reference) -> ControlOutput:
+        """One control tick of METHOD §4 steps 1–5 (module notes)."""
+        p = self.params
+        d = self.design
+        n = d.gear_ratio
+        k = d.mesh_stiffness
+        alpha = d.backlash_half_width
+        jm = d.load_inertia
+        ji = d.motor_inertia
+        filt = self.filters.update_channel
+
+        theta = measurement.motor_angles / n
+        omega_motor = measurement.motor_velocities / n
+        x1 = float(measurement.load_angle)
+        x2 = float(measurement.load_velocity)
+        x3 = float(theta.mean())
+        x4 = float(omega_motor.mean())
+        z = theta - x1
+
+        # Step 1 (METHOD §4.1).
+        e1 = x1 - reference.angle
+        a1 = reference.velocity - p.k1 * e1
+        # Step 2 (§4.2): filtered α1, load WESN, demanded mesh torque, bias, α2.
+        a1f, a1r = filt(0, a1)
+        e2 = x2 - a1f
+        vs = p.wesn_load.input_scale
+        zl = self._z_load
+        zl[0] = min(max(x2 / vs, -1.0), 1.0)
+        zl[1] = min(max(a1f / vs, -1.0), 1.0)
+        f_load = self.wesn_load.step(zl, e2)
+        demand = jm * (a1r - p.k2 * e2 - e1) + f_load
+        # Flank choice and bias switching from the low-passed demand (ours: a raw T* flips with
+        # every velocity ripple and the motors then rattle across the gap, docs/method.md).
+        if self._demand_lp is None:
+            self._demand_lp = demand
+        self._demand_lp += self._sign_gain * (demand - self._demand_lp)
+        demand_lp = self._demand_lp
+        if self.bias is not None:
+            omega = self.bias.update(measurement.time, z, demand_lp)
+            beta = self.bias.beta
+        else:
+            omega = None
+            beta = 0.0
+        flank = math.tanh(demand_lp / p.sign_smoothing)
+        a2 = x1 + demand / (4.0 * k) + alpha * flank * (1.0 - beta)
+        # Step 3 (§4.3).
+        a2f, a2r = filt(1, a2)
+        e3 = x3 - a2f
+        a3 = a2r - p.k3 * e3 - e2
+        # Step 4 (§4.4): filtered α3, motor WESN, mesh torque estimate, common command.
+        a3f, a3r = filt(2, a3)
+        e4 = x4 - a3f
+        vs = p.wesn_motor.input_scale
+        zm = self._z_motor
+        zm[0] = min(max(x4 / vs, -1.0), 1.0)
+        zm[1] = min(max(a3f / vs, -1.0), 1.0)
+        f_motor = self.wesn_motor.step(zm, e4)
+        if self.mesh_torque_mode == "measured":
+            dz = omega_motor - x2
+            mesh = np.where(z > alpha, k * (z - alpha), np.where(z < -alpha, k * (z + alpha), 0.0))
+            mesh = mesh + d.mesh_damping * dz * (np.abs(z) >= alpha)
+            t_hat = float(mesh.mean())
+        else:
+            t_hat = 0.25 * demand
+        v = ji * (a3r - p.k4 * e4 - e3) + t_hat + f_motor
+        # Step 5 (§4.5).
+        u = np.full(4, v)
+        if omega is not None:
+            u = u + omega
+        if p.sync_gain > 0.0:
+            u = u - p.sync_gain * (omega_motor - x4)
+        tau = u / n
+        limit = d.torque_limit
+        saturated = 1.0 if float(np.max(np.abs(tau))) > limit else 0.0
+        if saturated:
+            tau = np.clip(tau, -limit, limit)
+        bias_motor = np.zeros(4) if omega is None else omega / n
+        bias = self.bias
+        values = (
+            e1, e2, e3, e4,
+            a1, a1f, a1r, a2, a2f, a2r, a3, a3f, a3r,
+            demand, t_hat, f_load, f_motor,
+            self.wesn_load.weight_norm, self.wesn_motor.weight_norm, v,
+            beta,
+            0.0 if bias is None else float(bias.active),
+            0.0 if bias is None else bias.preload,
+            0.0 if bias is None else bias.funnel_radius,
+            0.0 if bias is None else bias.funnel_clipped,
+            saturated,
+        )  # fmt: skip
+        return ControlOutput(
+            motor_torque=tau,
+            bias_torque=bias_motor,
+            signals=dict(zip(SIGNAL_NAMES, values)),
+        )
+
+
+def make_dsc(
+    name: str,
+    params: DSCParams,
+    *,
+    design: DesignModel,
+    control_period: float,
+    rng: np.random.Generator,
+) -> DynamicSurfaceController:
+    """Build a DSC variant from its parameter type: filters from ``fof``/``chd``, bias from ``bias``.
+
+    Parameters
+    ----------
+    name : str
+        Registry name given to the controller.
+    params : DSCFOFParams or DSCCHDParams or DSCCHDConstantBiasParams or ProposedParams
+        Which sub-tables it has decides the parts.
+    design : DesignModel
+        Nominal plant.
+    control_period : float
+        s.
+    rng : numpy.random.Generator
+        Reservoir draws.
+    """
+    filters: FilterBank
+    if isinstance(params, DSCFOFParams):
+        filters = FirstOrderFilter(params.fof, period=control_period, n_channels=3)
+    elif isinstance(params, DSCCHDParams):
+        filters = ContinuousHybridDifferentiator(params.chd, period=control_period, n_channels=3)
+    else:
+        raise TypeError(f"{name}: parameters must name a filter (fof or chd), got {type(params)}")
+    bias: BiasLaw | None = None
+    bias_params = getattr(params, "bias", None)
+    if isinstance(bias_params, ConstantBiasParams):
+        bias = ConstantBiasTorque(bias_params)
+    elif isinstance(bias_params, AdaptiveBiasParams):
+        bias = AdaptiveBiasTorque(
+            bias_params,
+            backlash_half_width=design.backlash_half_width,
+            mesh_stiffness=design.mesh_stiffness,
+            period=control_period,
+        )
+    return DynamicSurfaceController(
+        name,
+        params,
+        filters=filters,
+        bias=bias,
+        design=design,
+        control_period=control_period,
+        rng=rng,
+    )
+
+
+__all__ = [
+    "SIGNAL_NAMES",
+    "DSCCHDConstantBiasParams",
+    "DSCCHDParams",
+    "DSCFOFParams",
+    "DSCParams",
+    "DynamicSurfaceController",
+    "MeshTorqueEstimate",
+    "ProposedParams",
+    "make_dsc",
+]
