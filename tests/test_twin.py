@@ -124,8 +124,7 @@ def test_smooth_drive_transmission_ratio_and_mesh_torque_balance() -> None:
     damping = g.load_damping * 0.5 * (s1.load_velocity + s0.load_velocity)
     total = float(np.sum(np.mean(mesh, axis=0)))
     assert total > 0
-    # Sampled once per period the contact chatter (~1 kHz) aliases, so only ~10 % here.
-    assert total - damping == pytest.approx(g.load_inertia * accel, rel=0.1)
+    assert total - damping == pytest.approx(g.load_inertia * accel, rel=0.02)
     # All four pinions drive: each on its driving flank, z_i >= alpha.
     assert np.all(s1.backlash > g.backlash_half_width * 0.99)
 

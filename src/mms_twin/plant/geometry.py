@@ -71,9 +71,10 @@ class GearTrainSpec:
         penetration at this torque must stay below 0.02·module.
     n_profile_points : int
         Involute points per flank of each collision tooth (its convex hull is the collision
-        shape), spaced for equal chord sag; 12 keeps the sag near 5 µm (:meth:`flank_sag`), a
-        load-side transmission error of ~20 µrad (2 % of alpha). Collision cost grows with it
-        (bare steps/s measured: 6 -> 19.5 k, 12 -> 16.4 k, 24 -> 12.1 k).
+        shape), spaced for equal chord sag; 24 keeps the sag near 1 µm (:meth:`flank_sag`),
+        below the mesh deflection at rated torque, so the mesh is linear (measured: with 12
+        points, ~5 µm sag, the static deflection has a ~6 µrad offset and T/delta varies 2x over
+        the torque range; with 24 it is proportional within ~7 %). Collision cost grows with it.
     """
 
     __pydantic_config__ = ConfigDict(extra="forbid")
@@ -95,7 +96,7 @@ class GearTrainSpec:
     tooth_friction: float = 0.0
     contact_margin: float = 0.0
     rated_motor_torque: float = 5.0
-    n_profile_points: int = 12
+    n_profile_points: int = 24
 
     def __post_init__(self) -> None:
         _positive = (

@@ -88,6 +88,11 @@ def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
     # face width the contact sits does not change the hinge dynamics, and fewer redundant
     # contacts make PGS faster and the mesh force less noisy (measured, see DESIGN notes).
     opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD
+    # Exact constraint-space diagonal for the soft-contact regulariser R = (1-d)/d * A_ii. The
+    # default approximation uses the bodies' translational inverse weights, which are zero for
+    # gears whose centre of mass is on their hinge: R collapses to 1e-15, the contacts become
+    # rigid, sit at zero penetration and flicker on/off (measured: mesh torque std ~ its mean).
+    opt.enableflags |= mujoco.mjtEnableBit.mjENBL_DIAGEXACT
     opt.gravity = [0.0, 0.0, 0.0]  # axes vertical through the centres of mass: no gravity torque
     spec.visual.global_.offwidth = 1280
     spec.stat.center = [0.0, 0.0, 0.0]
