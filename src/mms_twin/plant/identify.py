@@ -1,0 +1,417 @@
+"""Identification on the twin: the nominal numbers the lumped model and the controllers use.
+
+Every number is measured by running (or colliding) the MuJoCo model built from the geometry,
+never copied from the spec; the declared values are kept beside them for comparison.
+
+Experiments (ours; each a few thousand physics steps)
+-----------------------------------------------------
+* **Transmission ratio**: all four motors drive the same constant torque after the backlash is
+  taken up; n = mean motor travel / load travel.
+* **Free play, load held**: with the load at 0, each pinion is turned (kinematically, through
+  MuJoCo's collision detection) until its teeth touch the load's, both ways, by bisection; the
+  free play is the load-side angle between the two touches (declared: b / R_load = 2·alpha).
+* **Mesh stiffness k** (load-referred, one mesh, load free): pinion 1 alone in mesh, started at
+  rest on its flank, is driven by constant torques tau; after the start transient the mesh
+  torque is T = J_m·a + b_m·w (load equation, METHOD.md §1) and the deflection is
+  delta = z_1 - e_1 (e_1 its measured touch angle), both averaged over a window to beat the
+  contact chatter; k is the least-squares slope of T against delta over the torque levels.
+* **Mesh damping c**: the same single mesh, from rest on the flank, is hit by a torque step;
+  c is the value for which the lumped one-mesh model
+  J_r·d²delta/dt² + c·d delta/dt + k·delta = J_r·u/J_i, J_r = J_i·J_m/(J_i+J_m)
+  (METHOD.md §1 with D_alpha linear on the flank) best fits the twin's delta(t) (golden section
+  on the RMS error; the fit residual is reported).
+* **Reflected inertias** from the joint-space mass matrix (mj_fullM): J_i = n²·M[motor, motor],
+  J_m = M[load, load].
+* **Bearing damping** per side from the model's joint damping (referred: n²·d_motor), and a
+  coast-down check of their sum: the whole train spinning with no torque decays at
+  d(w)/dt = -(b_m + 4 b_i)/(J_m + 4 J_i) · w.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+import numpy.typing as npt
+
+from mms_twin import LOAD_NAME, MOTOR_NAMES
+from mms_twin.plant.base import LumpedParams
+from mms_twin.plant.geometry import GearTrainSpec
+from mms_twin.plant.mjcf import PINION_BODIES, build_model
+
+DEFAULT_IDENTIFIED_PATH: Path = Path(__file__).resolve().parents[3] / "models" / "mms4.identified.json"
+"""Where the default rig's identified parameters are committed (``models/``)."""
+
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class IdentificationReport:
+    """What :func:`identify` measured on the twin (SI units, load side unless stated).
+
+    Attributes
+    ----------
+    lumped : LumpedParams
+        The numbers for the lumped plant / design model.
+    gear_ratio_declared : float
+        N_load / N_pinion.
+    free_play : tuple of 4 floats
+        Measured free play of each pinion with the load held, rad, load side (order motor1..4).
+    free_play_declared : float
+        b / R_load, rad.
+    free_play_centre : tuple of 4 floats
+        Middle of each measured gap, rad (0 when the assembly is mid-gap as designed).
+    stiffness_torque, stiffness_deflection : tuple of floats
+        The static test points: mesh torque (N·m) and deflection beyond the touch angle (rad).
+    stiffness_offset : float
+        Deflection at zero torque of the fitted line T = k·(delta - offset), rad (the mean
+        transmission error of the faceted flanks in motion; ~0 for a clean mesh).
+    damping_fit_rms : float
+        RMS of the lumped fit of the step transient, rad, against ``damping_fit_peak`` (the
+        transient's peak deflection, rad).
+    damping_fit_peak : float
+    coastdown_damping : float
+        Total damping b_m + 4·b_i measured by coast-down, N·m·s/rad load-referred.
+    physics_timestep : float
+        s, the timestep the numbers were measured at (k and c depend on it).
+    mujoco_version : str
+    geometry : dict
+        The :class:`GearTrainSpec` fields.
+    """
+
+    lumped: LumpedParams
+    gear_ratio_declared: float
+    free_play: tuple[float, ...]
+    free_play_declared: float
+    free_play_centre: tuple[float, ...]
+    stiffness_torque: tuple[float, ...]
+    stiffness_deflection: tuple[float, ...]
+    stiffness_offset: float
+    damping_fit_rms: float
+    damping_fit_peak: float
+    coastdown_damping: float
+    physics_timestep: float
+    mujoco_version: str
+    geometry: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (tuples become lists)."""
+        out = dataclasses.asdict(self)
+        out["lumped"] = dataclasses.asdict(self.lumped)
+        return json.loads(json.dumps(out))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> IdentificationReport:
+        """Inverse of :meth:`to_dict`; unknown or missing keys are errors."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        missing = names - set(data)
+        if unknown or missing:
+            raise ValueError(
+                f"identified parameters: unknown keys {sorted(unknown)}, missing {sorted(missing)}"
+            )
+        kw = dict(data)
+        kw["lumped"] = LumpedParams(**data["lumped"])
+        for key in ("free_play", "free_play_centre", "stiffness_torque", "stiffness_deflection"):
+            kw[key] = tuple(float(v) for v in data[key])
+        kw["geometry"] = dict(data["geometry"])
+        return cls(**kw)
+
+    def geometry_spec(self) -> GearTrainSpec:
+        """The geometry the report was measured on."""
+        g = dict(self.geometry)
+        g["contact_solimp"] = tuple(g["contact_solimp"])
+        return GearTrainSpec(**g)
+
+    def summary(self) -> str:
+        """A few human-readable lines."""
+        lp = self.lumped
+        fp = ", ".join(f"{v * 1e3:.4f}" for v in self.free_play)
+        return "\n".join([
+            f"gear ratio       n   = {lp.gear_ratio:.5f}  (declared {self.gear_ratio_declared:g})",
+            f"free play (load held) = [{fp}] mrad  (declared {self.free_play_declared * 1e3:.4f})",
+            f"backlash half-width a = {lp.backlash_half_width * 1e3:.4f} mrad",
+            f"mesh stiffness   k   = {lp.mesh_stiffness:.4g} N·m/rad (load-referred, one mesh; "
+            f"offset {self.stiffness_offset * 1e6:.2f} µrad)",
+            f"mesh damping     c   = {lp.mesh_damping:.4g} N·m·s/rad "
+            f"(fit rms {self.damping_fit_rms / self.damping_fit_peak:.1%} of peak)",
+            f"inertias  J_i = {lp.motor_inertia:.5g}, J_m = {lp.load_inertia:.5g} kg·m² (load-referred)",
+            f"bearing damping b_i = {lp.motor_damping:.4g}, b_m = {lp.load_damping:.4g} N·m·s/rad; "
+            f"coast-down total {self.coastdown_damping:.4g} "
+            f"(model {lp.load_damping + 4 * lp.motor_damping:.4g})",
+        ])  # fmt: skip
+
+
+STATIC_SPEED = 2.0  # rad/s, load side, during the stiffness points (see _static_point)
+
+
+class _Rig:
+    """A bare model + data with ids resolved once (the experiments run on raw MuJoCo)."""
+
+    def __init__(self, geometry: GearTrainSpec, *, single_mesh: bool = False) -> None:
+        self.g = geometry
+        self.m = build_model(geometry)
+        self.d = mujoco.MjData(self.m)
+        m = self.m
+        self.n = geometry.gear_ratio
+        self.load_q = int(m.jnt_qposadr[m.joint(LOAD_NAME).id])
+        self.load_v = int(m.jnt_dofadr[m.joint(LOAD_NAME).id])
+        self.motor_q = np.array([m.jnt_qposadr[m.joint(n).id] for n in MOTOR_NAMES])
+        self.motor_v = np.array([m.jnt_dofadr[m.joint(n).id] for n in MOTOR_NAMES])
+        self.act = np.array([m.actuator(n).id for n in MOTOR_NAMES])
+        if single_mesh:
+            # Pinions 2-4 out of mesh: their teeth stop colliding (nothing else changes).
+            for body in PINION_BODIES[1:]:
+                bid = m.body(body).id
+                sel = m.geom_bodyid == bid
+                m.geom_contype[sel] = 0
+                m.geom_conaffinity[sel] = 0
+
+    def reset(self) -> None:
+        mujoco.mj_resetData(self.m, self.d)
+
+    def z(self, i: int) -> float:
+        return float(self.d.qpos[self.motor_q[i]] / self.n - self.d.qpos[self.load_q])
+
+    def touching(self, i: int, z: float) -> bool:
+        d = self.d
+        d.qpos[:] = 0.0
+        d.qpos[self.motor_q[i]] = z * self.n
+        mujoco.mj_forward(self.m, d)
+        return d.ncon > 0
+
+
+def _touch_angle(rig: _Rig, i: int, sign: float) -> float:
+    """|z| at which pinion i first touches the held load on the ``sign`` flank, rad."""
+    lo, hi = 0.0, 0.5 * math.pi / rig.g.load_teeth  # half a pitch is surely past the flank
+    if rig.touching(i, 0.0):
+        raise RuntimeError(f"{MOTOR_NAMES[i]} touches the load at z = 0: assembly is not mid-gap")
+    for _ in range(48):
+        mid = 0.5 * (lo + hi)
+        if rig.touching(i, sign * mid):
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+def _gear_ratio(geometry: GearTrainSpec, torque: float) -> float:
+    rig = _Rig(geometry)
+    rig.reset()
+    d = rig.d
+    d.ctrl[rig.act] = torque
+    dt = geometry.physics_timestep
+    mujoco.mj_step(rig.m, d, nstep=round(0.05 / dt))  # take up the backlash
+    q0 = d.qpos.copy()
+    mujoco.mj_step(rig.m, d, nstep=round(0.5 / dt))
+    dq = d.qpos - q0
+    return float(np.mean(dq[rig.motor_q]) / dq[rig.load_q])
+
+
+def _flank_start(rig: _Rig, touch: float, torque: float, speed: float = 0.0) -> None:
+    """Pinion 1 exactly touching its positive flank, the pair turning together at ``speed``
+    (rad/s, load side), torque ``torque`` (N·m) on motor 1."""
+    rig.reset()
+    d = rig.d
+    d.qpos[rig.motor_q[0]] = touch * rig.n
+    d.qvel[rig.load_v] = speed
+    d.qvel[rig.motor_v[0]] = rig.n * speed
+    d.ctrl[:] = 0.0
+    d.ctrl[rig.act[0]] = torque
+
+
+def _static_point(rig: _Rig, touch: float, torque: float) -> tuple[float, float]:
+    """(mean mesh torque N·m, mean deflection rad) for one constant drive torque."""
+    g = rig.g
+    dt = g.physics_timestep
+    # Turning at STATIC_SPEED the window spans several tooth pitches, so the faceted flanks'
+    # transmission error (a few µrad, tooth-periodic) averages out of the deflection.
+    _flank_start(rig, touch, torque, STATIC_SPEED)
+    d = rig.d
+    mujoco.mj_step(rig.m, d, nstep=round(0.02 / dt))  # start transient
+    pitch = 2.0 * math.pi / g.load_teeth
+    n_avg = round(4 * pitch / STATIC_SPEED / dt)
+    w0 = float(d.qvel[rig.load_v])
+    deflection = 0.0
+    velocity = 0.0
+    for _ in range(n_avg):
+        mujoco.mj_step(rig.m, d)
+        deflection += rig.z(0) - touch
+        velocity += float(d.qvel[rig.load_v])
+    w1 = float(d.qvel[rig.load_v])
+    # Load equation (METHOD.md §1 with one mesh): J_m·a = T - b_m·w.
+    mesh = g.load_inertia * (w1 - w0) / (n_avg * dt) + g.load_damping * velocity / n_avg
+    return mesh, deflection / n_avg
+
+
+def _step_transient(rig: _Rig, touch: float, torque: float, seconds: float) -> npt.NDArray[np.float64]:
+    dt = rig.g.physics_timestep
+    _flank_start(rig, touch, torque)
+    out = np.empty(round(seconds / dt) + 1)
+    out[0] = 0.0
+    for k in range(1, out.size):
+        mujoco.mj_step(rig.m, rig.d)
+        out[k] = rig.z(0) - touch
+    return out
+
+
+def _lumped_step(k: float, c: float, j_i: float, j_m: float, u: float,
+                 t: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Exact response delta(t) of J_r·x'' + c·x' + k·x = J_r·u/J_i from rest (no contact loss)."""
+    j_r = j_i * j_m / (j_i + j_m)
+    a = np.array([[0.0, 1.0], [-k / j_r, -c / j_r]])
+    x_ss = np.array([u / j_i * j_r / k, 0.0])
+    lam, vec = np.linalg.eig(a)
+    coef = np.linalg.solve(vec, -x_ss)
+    x = (vec[0][None, :] * coef[None, :] * np.exp(np.outer(t, lam))).sum(axis=1).real
+    return x_ss[0] + x
+
+
+def _fit_damping(k: float, j_i: float, j_m: float, u: float, t: npt.NDArray[np.float64],
+                 delta: npt.NDArray[np.float64]) -> tuple[float, float]:
+    """Golden-section search of c (log scale) minimising the RMS fit error; (c, rms)."""
+    c_crit = 2.0 * math.sqrt(k * j_i * j_m / (j_i + j_m))
+
+    def cost(log_c: float) -> float:
+        model = _lumped_step(k, math.exp(log_c), j_i, j_m, u, t)
+        return float(np.sqrt(np.mean((model - delta) ** 2)))
+
+    lo, hi = math.log(0.01 * c_crit), math.log(20.0 * c_crit)
+    phi = (math.sqrt(5.0) - 1.0) / 2.0
+    x1, x2 = hi - phi * (hi - lo), lo + phi * (hi - lo)
+    f1, f2 = cost(x1), cost(x2)
+    for _ in range(40):
+        if f1 < f2:
+            hi, x2, f2 = x2, x1, f1
+            x1 = hi - phi * (hi - lo)
+            f1 = cost(x1)
+        else:
+            lo, x1, f1 = x1, x2, f2
+            x2 = lo + phi * (hi - lo)
+            f2 = cost(x2)
+    best = 0.5 * (lo + hi)
+    return math.exp(best), cost(best)
+
+
+def _coastdown(geometry: GearTrainSpec, speed: float, seconds: float) -> float:
+    """Total load-referred damping from the decay of the spinning train, N·m·s/rad."""
+    rig = _Rig(geometry)
+    rig.reset()
+    d = rig.d
+    n = rig.n
+    # Spin up under torque so every pinion rests on its flank, then let go.
+    d.qvel[rig.load_v] = speed
+    d.qvel[rig.motor_v] = n * speed
+    dt = geometry.physics_timestep
+    d.ctrl[rig.act] = 0.2
+    mujoco.mj_step(rig.m, d, nstep=round(0.05 / dt))
+    d.ctrl[:] = 0.0
+    mujoco.mj_step(rig.m, d, nstep=round(0.05 / dt))
+    w0 = float(d.qvel[rig.load_v])
+    mujoco.mj_step(rig.m, d, nstep=round(seconds / dt))
+    w1 = float(d.qvel[rig.load_v])
+    j_total = geometry.load_inertia + 4 * geometry.load_referred_motor_inertia
+    return j_total * math.log(w0 / w1) / seconds
+
+
+def identify(geometry: GearTrainSpec, *, torque_limit: float = 5.0) -> IdentificationReport:
+    """Measure the lumped parameters of ``geometry`` on the twin (a second or two of CPU).
+
+    ``torque_limit`` (N·m, motor side) sets the test torques: the static stiffness points at
+    20 %, 50 % and 80 % of it (below ~20 % the facets' µrad transmission error is a large part
+    of the deflection), the ratio drive and the damping step at 10 %.
+    """
+    if not torque_limit > 0:
+        raise ValueError(f"identify.torque_limit must be > 0, got {torque_limit}")
+    g = geometry
+    n_declared = g.gear_ratio
+
+    # Free play, load held (collision geometry, bisection).
+    rig = _Rig(g)
+    plus = [_touch_angle(rig, i, +1.0) for i in range(4)]
+    minus = [_touch_angle(rig, i, -1.0) for i in range(4)]
+    free_play = tuple(p + q for p, q in zip(plus, minus, strict=True))
+    centre = tuple(0.5 * (p - q) for p, q in zip(plus, minus, strict=True))
+
+    # Reflected inertias from the mass matrix.
+    mujoco.mj_resetData(rig.m, rig.d)
+    mujoco.mj_forward(rig.m, rig.d)
+    full = np.zeros((rig.m.nv, rig.m.nv))
+    mujoco.mj_fullM(rig.m, rig.d, full)
+    j_rotor = float(np.mean([full[v, v] for v in rig.motor_v]))
+    j_m = float(full[rig.load_v, rig.load_v])
+
+    ratio = _gear_ratio(g, 0.1 * torque_limit)
+    j_i = ratio**2 * j_rotor
+
+    # Static mesh stiffness, one mesh, load free.
+    single = _Rig(g, single_mesh=True)
+    points = [_static_point(single, plus[0], f * torque_limit) for f in (0.2, 0.5, 0.8)]
+    torques = np.array([p[0] for p in points])
+    deflections = np.array([p[1] for p in points])
+    slope, intercept = np.polyfit(deflections, torques, 1)
+    k = float(slope)
+    if not k > 0:
+        raise RuntimeError(f"identified mesh stiffness is not positive: {k}")
+
+    # Mesh damping from a torque step.
+    seconds = 0.015
+    u = ratio * 0.1 * torque_limit
+    delta = _step_transient(single, plus[0], 0.1 * torque_limit, seconds)
+    t = np.arange(delta.size) * g.physics_timestep
+    c, rms = _fit_damping(k, j_i, j_m, u, t, delta)
+
+    b_i = ratio**2 * float(rig.m.dof_damping[rig.motor_v[0]])
+    b_m = float(rig.m.dof_damping[rig.load_v])
+    coast = _coastdown(g, speed=10.0, seconds=1.0)
+
+    lumped = LumpedParams(
+        gear_ratio=ratio,
+        motor_inertia=j_i,
+        load_inertia=j_m,
+        mesh_stiffness=k,
+        mesh_damping=c,
+        backlash_half_width=0.5 * float(np.mean(free_play)),
+        motor_damping=b_i,
+        load_damping=b_m,
+    )
+    geometry_dict = dataclasses.asdict(g)
+    geometry_dict["contact_solimp"] = list(g.contact_solimp)
+    return IdentificationReport(
+        lumped=lumped,
+        gear_ratio_declared=n_declared,
+        free_play=free_play,
+        free_play_declared=g.backlash_angle,
+        free_play_centre=centre,
+        stiffness_torque=tuple(float(v) for v in torques),
+        stiffness_deflection=tuple(float(v) for v in deflections),
+        stiffness_offset=float(-intercept / slope),
+        damping_fit_rms=rms,
+        damping_fit_peak=float(np.max(np.abs(delta))),
+        coastdown_damping=coast,
+        physics_timestep=g.physics_timestep,
+        mujoco_version=mujoco.__version__,
+        geometry=geometry_dict,
+    )
+
+
+def write_identified(report: IdentificationReport, path: str | Path | None = None) -> Path:
+    """Write ``report`` as JSON (default ``models/mms4.identified.json``); returns the path."""
+    target = DEFAULT_IDENTIFIED_PATH if path is None else Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(json.dumps(report.to_dict(), indent=2, sort_keys=True) + "\n")
+    return target
+
+
+def load_identified(path: str | Path | None = None) -> IdentificationReport:
+    """Read a report written by :func:`write_identified` (default the committed one)."""
+    source = DEFAULT_IDENTIFIED_PATH if path is None else Path(path)
+    try:
+        data = json.loads(source.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{source}: no identified parameters (run `mms-twin model identify`)") from None
+    return IdentificationReport.from_dict(data)

@@ -1,0 +1,109 @@
+"""What ``mms-twin model check|export`` and ``mms-twin bench`` call: fast checks of the model.
+
+Kept apart from the generator so the CLI stays thin and these stay testable.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from mms_twin import LOAD_NAME, MOTOR_NAMES
+from mms_twin.plant.geometry import GearTrainSpec
+from mms_twin.plant.mjcf import DEFAULT_MODEL_PATH, build_model, to_xml
+
+
+def export(path: str | Path | None = None, geometry: GearTrainSpec | None = None) -> Path:
+    """Write the generator's MJCF (default rig, default ``models/mms4.xml``); returns the path."""
+    target = DEFAULT_MODEL_PATH if path is None else Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(to_xml(GearTrainSpec() if geometry is None else geometry))
+    return target
+
+
+def check(geometry: GearTrainSpec | None = None, *, seconds: float = 0.2) -> str:
+    """Build the model, compare the committed file with the generator, drive it ``seconds``.
+
+    Returns a short report; raises RuntimeError naming the problem (stale or missing committed
+    file for the default rig, non-finite state, MuJoCo warnings, ratio off by > 0.5 %).
+    """
+    g = GearTrainSpec() if geometry is None else geometry
+    lines = []
+    model = build_model(g)
+    lines.append(
+        f"model: {model.nbody - 1} bodies, {model.ngeom} geoms, timestep {model.opt.timestep * 1e3:g} ms, "
+        f"n = {g.gear_ratio:g}, backlash {g.backlash_angle * 1e3:.4g} mrad (load side)"
+    )
+    if g == GearTrainSpec():
+        if not DEFAULT_MODEL_PATH.exists():
+            lines.append(f"committed model: {DEFAULT_MODEL_PATH} absent (installed package); generator used")
+        else:
+            if DEFAULT_MODEL_PATH.read_text() != to_xml(g):
+                raise RuntimeError(
+                    f"{DEFAULT_MODEL_PATH} differs from the generator output: run `mms-twin model export`"
+                )
+            mujoco.MjModel.from_xml_path(str(DEFAULT_MODEL_PATH))
+            lines.append(f"committed model: {DEFAULT_MODEL_PATH.name} matches the generator and loads")
+    data = mujoco.MjData(model)
+    load_q = model.jnt_qposadr[model.joint(LOAD_NAME).id]
+    motor_q = np.array([model.jnt_qposadr[model.joint(n).id] for n in MOTOR_NAMES])
+    act = np.array([model.actuator(n).id for n in MOTOR_NAMES])
+    data.ctrl[act] = 0.5
+    steps = max(1, round(seconds / g.physics_timestep))
+    mujoco.mj_step(model, data, nstep=steps // 4)
+    q0 = data.qpos.copy()
+    mujoco.mj_step(model, data, nstep=steps - steps // 4)
+    if not np.all(np.isfinite(data.qpos)):
+        raise RuntimeError("non-finite joint state while driving the model")
+    warnings = {mujoco.mjtWarning(i).name: int(w) for i, w in enumerate(data.warning.number) if w}
+    if warnings:
+        raise RuntimeError(f"MuJoCo warnings while driving the model: {warnings}")
+    dq = data.qpos - q0
+    ratio = float(np.mean(dq[motor_q]) / dq[load_q])
+    if abs(ratio / g.gear_ratio - 1.0) > 5e-3:
+        raise RuntimeError(f"transmission ratio {ratio:.5f} differs from {g.gear_ratio:g} by > 0.5 %")
+    z = data.qpos[motor_q] / g.gear_ratio - data.qpos[load_q]
+    lines.append(
+        f"driven {seconds:g} s at 0.5 N·m per motor: ratio {ratio:.5f}, "
+        f"z/alpha = {np.array2string(z / g.backlash_half_width, precision=3)}"
+    )
+    return "\n".join(lines)
+
+
+def bare_physics_rate(
+    geometry: GearTrainSpec | None = None, *, seconds: float = 2.0, torque: float = 2.5
+) -> dict[str, float]:
+    """Bare ``mj_step`` rate of the twin under reversing drive (no Python per step).
+
+    Four motors, square-wave torque ±``torque`` N·m at 1, 3.3, 8.7 and 20 Hz, applied in 1 ms
+    blocks of ``mj_step(nstep=...)`` so the Python overhead is negligible. Returns
+    ``{"steps_per_second", "real_time_factor", "physics_timestep", "seconds", "mean_contacts"}``.
+    """
+    g = GearTrainSpec() if geometry is None else geometry
+    model = build_model(g)
+    data = mujoco.MjData(model)
+    act = np.array([model.actuator(n).id for n in MOTOR_NAMES])
+    freqs = np.array([1.0, 3.3, 8.7, 20.0])
+    block = max(1, round(1e-3 / g.physics_timestep))
+    n_blocks = max(1, round(seconds / (block * g.physics_timestep)))
+    contacts = 0
+    elapsed = 0.0
+    for k in range(n_blocks):
+        t = k * block * g.physics_timestep
+        data.ctrl[act] = torque * np.sign(np.sin(2 * math.pi * freqs * t + np.arange(4) * 0.7) + 1e-12)
+        start = time.perf_counter()
+        mujoco.mj_step(model, data, nstep=block)
+        elapsed += time.perf_counter() - start
+        contacts += data.ncon
+    steps = n_blocks * block
+    return {
+        "steps_per_second": steps / elapsed,
+        "real_time_factor": steps * g.physics_timestep / elapsed,
+        "physics_timestep": g.physics_timestep,
+        "seconds": steps * g.physics_timestep,
+        "mean_contacts": contacts / n_blocks,
+    }

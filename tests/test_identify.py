@@ -1,0 +1,99 @@
+"""Identification on the twin: numbers measured by running it, consistent with each other."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from mms_twin.plant import identify as ident
+from mms_twin.plant.geometry import GearTrainSpec
+from mms_twin.plant.identify import (
+    DEFAULT_IDENTIFIED_PATH,
+    IdentificationReport,
+    identify,
+    load_identified,
+    write_identified,
+)
+
+
+@pytest.fixture(scope="module")
+def report() -> IdentificationReport:
+    return identify(GearTrainSpec())
+
+
+def test_ratio_and_free_play_match_the_geometry(report: IdentificationReport) -> None:
+    g = GearTrainSpec()
+    assert report.lumped.gear_ratio == pytest.approx(g.gear_ratio, rel=5e-3)
+    for play in report.free_play:
+        assert play == pytest.approx(g.backlash_angle, rel=0.2)
+    # Assembled mid-gap: each measured gap is centred on z = 0.
+    assert np.max(np.abs(report.free_play_centre)) < 1e-3 * g.backlash_half_width
+    assert report.lumped.backlash_half_width == pytest.approx(np.mean(report.free_play) / 2)
+
+
+def test_free_play_follows_the_declared_backlash() -> None:
+    wide = GearTrainSpec(circular_backlash=1.0e-3)
+    rig = ident._Rig(wide)
+    play = ident._touch_angle(rig, 2, +1.0) + ident._touch_angle(rig, 2, -1.0)
+    assert play == pytest.approx(wide.backlash_angle, rel=0.02)
+
+
+def test_inertias_and_damping_are_the_model_s(report: IdentificationReport) -> None:
+    g = GearTrainSpec()
+    lp = report.lumped
+    assert lp.motor_inertia == pytest.approx(g.gear_ratio**2 * g.motor_inertia, rel=1e-3)
+    assert lp.load_inertia == pytest.approx(g.load_inertia, rel=1e-9)
+    assert lp.motor_damping == pytest.approx(lp.gear_ratio**2 * g.motor_damping, rel=1e-2)
+    # The coast-down of the whole train sees the sum of the bearing dampings.
+    assert report.coastdown_damping == pytest.approx(lp.load_damping + 4 * lp.motor_damping, rel=0.2)
+
+
+def test_stiffness_predicts_the_static_deflection_at_another_torque(report) -> None:
+    """k from the fit at 20/50/80 % of the limit predicts the deflection at 40 % within 10 %."""
+    g = GearTrainSpec()
+    k = report.lumped.mesh_stiffness
+    assert k > 0 and report.lumped.mesh_damping > 0
+    assert abs(report.stiffness_offset) < 0.01 * g.backlash_half_width
+    rig = ident._Rig(g, single_mesh=True)
+    touch = ident._touch_angle(ident._Rig(g), 0, +1.0)
+    torque, deflection = ident._static_point(rig, touch, 2.0)
+    assert torque == pytest.approx(g.gear_ratio * 2.0 * g.load_inertia
+                                   / (g.load_inertia + g.load_referred_motor_inertia), rel=0.02)  # fmt: skip
+    assert deflection == pytest.approx(torque / k + report.stiffness_offset, rel=0.1)
+    # The mesh is far stiffer than the backlash is wide: full drive deflects < 5 % of alpha.
+    assert 4 * 5.0 * g.gear_ratio / (4 * k) < 0.05 * g.backlash_half_width
+
+
+def test_damping_fit_describes_the_transient(report: IdentificationReport) -> None:
+    assert report.damping_fit_rms < 0.25 * report.damping_fit_peak
+
+
+def test_report_round_trips_through_json(tmp_path, report) -> None:
+    path = write_identified(report, tmp_path / "id.json")
+    again = load_identified(path)
+    assert again == report
+    assert again.geometry_spec() == GearTrainSpec()
+    data = json.loads(path.read_text())
+    data["surprise"] = 1
+    with pytest.raises(ValueError, match=r"unknown keys \['surprise'\]"):
+        IdentificationReport.from_dict(data)
+    with pytest.raises(FileNotFoundError, match="mms-twin model identify"):
+        load_identified(tmp_path / "missing.json")
+
+
+def test_committed_identification_is_current(report: IdentificationReport) -> None:
+    committed = load_identified(DEFAULT_IDENTIFIED_PATH)
+    assert committed.geometry_spec() == GearTrainSpec()
+    fresh = dataclasses.asdict(report.lumped)
+    for name, value in dataclasses.asdict(committed.lumped).items():
+        assert value == pytest.approx(fresh[name], rel=1e-6), (
+            f"models/mms4.identified.json is stale in {name}: run `mms-twin model identify --write`"
+        )
+
+
+def test_bad_torque_limit_refused() -> None:
+    with pytest.raises(ValueError, match=r"identify\.torque_limit must be > 0, got 0"):
+        identify(GearTrainSpec(), torque_limit=0)
