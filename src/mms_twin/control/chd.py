@@ -246,7 +246,13 @@ class ContinuousHybridDifferentiator:
     def update(
         self, values: npt.ArrayLike
     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-        """Feed the current input of every channel; return (x1, x2), each shape (n_channels,)."""
+        """Feed the current input of every channel; return (x1, x2), each shape (n_channels,).
+
+        Parameters
+        ----------
+        values : array_like, shape (n_channels,)
+            Current input of every channel, in the input's unit.
+        """
         v = np.asarray(values, dtype=np.float64).reshape(self.n_channels)
         for i in range(self.n_channels):
             if not self._started[i]:
@@ -262,6 +268,13 @@ class ContinuousHybridDifferentiator:
 
         The scalar path the DSC chain uses: its three filters depend on each other within a
         tick, so they are advanced one after the other.
+
+        Parameters
+        ----------
+        channel : int
+            Channel index, 0 <= channel < n_channels.
+        value : float
+            Its current input.
         """
         if not self._started[channel]:
             self._started[channel] = True

@@ -119,8 +119,8 @@ class DSCParams:
 
     __pydantic_config__ = ConfigDict(extra="forbid")
 
-    k1: float = 20.0
-    k2: float = 20.0
+    k1: float = 40.0
+    k2: float = 40.0
     k3: float = 40.0
     k4: float = 40.0
     sign_smoothing: float = 0.5
@@ -301,7 +301,21 @@ class DynamicSurfaceController:
             self.bias.reset()
 
     def step(self, measurement: Measurement, reference: Reference) -> ControlOutput:
-        """One control tick of METHOD §4 steps 1–5 (module notes)."""
+        """One control tick of METHOD §4 steps 1–5 (module notes).
+
+        Parameters
+        ----------
+        measurement : Measurement
+            Encoder readings (motor side angles/velocities are divided by n here).
+        reference : Reference
+            y_d and ẏ_d of the load (ÿ_d is not used: the chain differentiates α1 itself).
+
+        Returns
+        -------
+        ControlOutput
+            Motor torques (motor side, bias included, clipped to the limit), the bias part, and
+            the signals of :data:`SIGNAL_NAMES`.
+        """
         p = self.params
         d = self.design
         n = d.gear_ratio

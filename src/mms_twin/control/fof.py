@@ -109,14 +109,28 @@ class FirstOrderFilter:
     def update(
         self, values: npt.ArrayLike
     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-        """Feed the current input of every channel; return (x, dx/dt), each (n_channels,)."""
+        """Feed the current input of every channel; return (x, dx/dt), each (n_channels,).
+
+        Parameters
+        ----------
+        values : array_like, shape (n_channels,)
+            Current input of every channel, in the input's unit.
+        """
         v = np.asarray(values, dtype=np.float64).reshape(self.n_channels)
         for i in range(self.n_channels):
             self.update_channel(i, float(v[i]))
         return self.value, self.derivative
 
     def update_channel(self, channel: int, value: float) -> tuple[float, float]:
-        """Feed one channel's current input; return its (x, dx/dt) as floats."""
+        """Feed one channel's current input; return its (x, dx/dt) as floats.
+
+        Parameters
+        ----------
+        channel : int
+            Channel index, 0 <= channel < n_channels.
+        value : float
+            Its current input.
+        """
         if not self._started[channel]:
             self._started[channel] = True
             self._x[channel] = value

@@ -117,7 +117,15 @@ class PIDController:
         self._velocity: float | None = None
 
     def step(self, measurement: Measurement, reference: Reference) -> ControlOutput:
-        """One tick of the module's law; returns τ_i = U/(4n) for every motor."""
+        """One tick of the module's law; returns τ_i = U/(4n) for every motor.
+
+        Parameters
+        ----------
+        measurement : Measurement
+            Only the load encoder (angle, velocity) is used.
+        reference : Reference
+            y_d, ẏ_d and ÿ_d (the last only with ``acceleration_feedforward`` > 0).
+        """
         p = self.params
         d = self.design
         x = float(measurement.load_angle)

@@ -1,0 +1,170 @@
+"""The DSC chain (METHOD.md §4) and its variants, closed loop on a tiny reduced plant."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from _control_plant import ReducedPlant, ReducedPlantSpec, run_closed_loop
+
+from mms_twin.control.bias_torque import AdaptiveBiasTorque, ConstantBiasTorque
+from mms_twin.control.dsc import (
+    SIGNAL_NAMES,
+    DSCCHDConstantBiasParams,
+    DSCCHDParams,
+    DSCFOFParams,
+    DynamicSurfaceController,
+    ProposedParams,
+    make_dsc,
+)
+from mms_twin.control.ppf import rho
+from mms_twin.control.wesn import WESNParams
+
+T = 1.0e-3
+SOFT = ReducedPlantSpec()  # k = 5e3 N·m/rad
+STIFF = ReducedPlantSpec(mesh_stiffness=1e6, mesh_damping=50.0, physics_timestep=2e-5)  # twin-like
+VARIANTS = {
+    "dsc-fof": DSCFOFParams(),
+    "dsc-chd": DSCCHDParams(),
+    "dsc-chd-cbias": DSCCHDConstantBiasParams(),
+    "proposed": ProposedParams(),
+}
+
+
+def _make(name, params=None, spec=STIFF, seed=0):
+    return make_dsc(
+        name,
+        VARIANTS[name] if params is None else params,
+        design=spec.design(),
+        control_period=T,
+        rng=np.random.default_rng(seed),
+    )
+
+
+@pytest.fixture(scope="module")
+def soft_runs():
+    return {name: run_closed_loop(_make(name), ReducedPlant(STIFF), 6.0) for name in VARIANTS}
+
+
+def test_variants_are_one_class_configured_by_filter_and_bias():
+    kinds = {}
+    for name in VARIANTS:
+        c = _make(name)
+        assert type(c) is DynamicSurfaceController
+        kinds[name] = (c.filters.kind, type(c.bias).__name__ if c.bias else None)
+    assert kinds == {
+        "dsc-fof": ("fof", None),
+        "dsc-chd": ("chd", None),
+        "dsc-chd-cbias": ("chd", ConstantBiasTorque.__name__),
+        "proposed": ("chd", AdaptiveBiasTorque.__name__),
+    }
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_each_variant_tracks_the_sine_with_bounded_signals(soft_runs, name):
+    run = soft_runs[name]
+    late = run.window(1.0)
+    assert np.sqrt(np.mean(run.error[late] ** 2)) < 1e-3
+    assert np.max(np.abs(run.motor_torque)) <= STIFF.torque_limit
+    for key in SIGNAL_NAMES:
+        assert np.all(np.isfinite(run.signals[key])), key
+
+
+def test_proposed_stays_inside_the_default_envelope(soft_runs):
+    run = soft_runs["proposed"]
+    envelope = np.array([rho(t, 0.05, 2e-3, 2.0) for t in run.time])
+    assert np.all(np.abs(run.error) < envelope)
+
+
+def test_switching_bias_spends_far_less_energy_than_constant_bias(soft_runs):
+    late = soft_runs["proposed"].window(1.0)
+    energy = {
+        name: np.sum(np.abs(soft_runs[name].bias_torque[late])) * T
+        for name in ("proposed", "dsc-chd-cbias")
+    }
+    assert 0 < energy["proposed"] < 0.5 * energy["dsc-chd-cbias"]
+    # and the adaptive bias really switches: off for most of the run, on around reversals
+    beta = soft_runs["proposed"].signals["bias_activation"][late]
+    assert 0.05 < np.mean(beta > 0) < 0.6
+    assert np.all(np.abs(soft_runs["proposed"].bias_torque.sum(axis=1)) < 1e-12)
+
+
+def test_no_bias_variants_command_zero_bias(soft_runs):
+    for name in ("dsc-fof", "dsc-chd"):
+        assert np.all(soft_runs[name].bias_torque == 0.0)
+
+
+def test_wesn_cancels_friction():
+    off = WESNParams(enabled=False)
+    base = run_closed_loop(_make("dsc-chd"), ReducedPlant(STIFF), 4.0)
+    without = run_closed_loop(
+        _make("dsc-chd", DSCCHDParams(wesn_load=off)), ReducedPlant(STIFF), 4.0
+    )
+    late = base.window(1.0)
+    rms = lambda r: np.sqrt(np.mean(r.error[late] ** 2))  # noqa: E731
+    assert rms(base) < 0.5 * rms(without)
+
+
+def test_low_passed_flank_choice_stops_rattle_on_a_stiff_mesh():
+    # With the raw demand choosing the flank, its ripple flips α·tanh(T*/T_s) and the motors
+    # bang across the gap at ~100 Hz; the low-passed demand (docs/method.md) removes that.
+    rough = {}
+    for tf in (0.0, 0.03):
+        c = _make("dsc-chd", DSCCHDParams(sign_filter_time=tf), spec=STIFF)
+        run = run_closed_loop(c, ReducedPlant(STIFF), 3.0)
+        late = run.window(1.0)
+        rough[tf] = np.std(np.diff(run.motor_torque[late, 0]))
+    assert rough[0.03] < 0.5 * rough[0.0]
+
+
+def test_same_seed_same_run_other_seed_other_run_and_reset_restarts():
+    a = run_closed_loop(_make("proposed", seed=5), ReducedPlant(STIFF), 1.0)
+    b = run_closed_loop(_make("proposed", seed=5), ReducedPlant(STIFF), 1.0)
+    c = run_closed_loop(_make("proposed", seed=6), ReducedPlant(STIFF), 1.0)
+    np.testing.assert_array_equal(a.motor_torque, b.motor_torque)
+    assert not np.array_equal(a.motor_torque, c.motor_torque)
+    ctrl = _make("proposed", seed=5)
+    run_closed_loop(ctrl, ReducedPlant(STIFF), 0.5)
+    again = run_closed_loop(ctrl, ReducedPlant(STIFF), 1.0)  # run_closed_loop resets first
+    np.testing.assert_array_equal(a.motor_torque, again.motor_torque)
+
+
+def test_signals_are_plain_floats_named_like_signal_names():
+    c = _make("proposed")
+    plant = ReducedPlant(SOFT)
+    m = plant.reset()
+    from _control_plant import sine_reference
+
+    out = c.step(m, sine_reference(0.0))
+    assert tuple(out.signals) == c.signal_names == SIGNAL_NAMES
+    assert all(type(v) is float for v in out.signals.values())
+    assert out.motor_torque.shape == out.bias_torque.shape == (4,)
+
+
+def test_saturation_is_clipped_and_flagged():
+    spec = ReducedPlantSpec(torque_limit=0.05)
+    c = _make("dsc-chd", spec=spec)
+    run = run_closed_loop(c, ReducedPlant(spec), 0.3)
+    assert np.max(np.abs(run.motor_torque)) <= 0.05 + 1e-15
+    assert run.signals["saturated"].max() == 1.0
+
+
+def test_measured_mesh_torque_option_tracks_on_a_soft_mesh():
+    c = _make("dsc-chd", DSCCHDParams(mesh_torque_estimate="measured"), spec=SOFT)
+    assert c.mesh_torque_mode == "measured"
+    run = run_closed_loop(c, ReducedPlant(SOFT), 4.0)
+    assert np.sqrt(np.mean(run.error[run.window(1.0)] ** 2)) < 2e-3
+
+
+def test_auto_mesh_torque_mode_follows_the_mesh_mode():
+    soft = _make("dsc-chd", DSCCHDParams(mesh_torque_estimate="auto"), spec=SOFT)
+    stiff = _make("dsc-chd", DSCCHDParams(mesh_torque_estimate="auto"), spec=STIFF)
+    assert math.sqrt(SOFT.mesh_stiffness / SOFT.motor_inertia) * T < 1.0
+    assert (soft.mesh_torque_mode, stiff.mesh_torque_mode) == ("measured", "demand")
+
+
+def test_invalid_gain_is_rejected():
+    with pytest.raises(ValueError) as err:
+        DSCCHDParams(k1=0.0)
+    assert str(err.value) == "dsc.k1 must be > 0, got 0.0"
