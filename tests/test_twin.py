@@ -173,9 +173,19 @@ def test_divergence_is_detected_with_time_and_place() -> None:
 
     q = make()
     q.reset(np.random.default_rng(0))
-    with pytest.raises(PlantDivergedError) as err:
-        q.step(np.array([np.nan, 0.0, 0.0, 0.0]))
-    assert err.value.time == pytest.approx(PERIOD)
+    q.step(np.zeros(4))
+    with pytest.raises(PlantDivergedError, match=r"non-finite torque command for motor2") as err:
+        q.step(np.array([0.0, np.nan, 0.0, 0.0]))
+    assert err.value.where == "motor2 command" and err.value.time == pytest.approx(PERIOD)
+
+
+def test_mujoco_warnings_are_divergence(monkeypatch, tmp_path) -> None:
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT to the working directory
+    p = make()
+    p.reset(np.random.default_rng(0))
+    p.data.qvel[0] = np.inf  # as if the integration had blown up
+    with pytest.raises(PlantDivergedError, match=r"MuJoCo warning\(s\) mjWARN_BADQVEL at t = 0\.001 s"):
+        p.step(np.zeros(4))
 
 
 def _reversing_run(geometry: GearTrainSpec, seconds: float) -> tuple[np.ndarray, np.ndarray, float]:

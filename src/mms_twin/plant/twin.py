@@ -187,6 +187,12 @@ class TwinPlant:
         tau = self._applied
         np.minimum(motor_torque, lim, out=tau)
         np.maximum(tau, -lim, out=tau)
+        if not math.isfinite(float(tau.sum())):
+            bad = MOTOR_NAMES[int(np.argmax(~np.isfinite(tau)))]
+            t = self.time
+            raise PlantDivergedError(
+                f"non-finite torque command for {bad} at t = {t:.6g} s", time=t, where=f"{bad} command"
+            )
         d.ctrl[self._actuators] = tau
         load_dist, motor_dist = self._disturbance.torques(self.time)
         load_drive = load_dist + float(extra_load_torque)
