@@ -87,8 +87,8 @@ class WESNParams:
     activation: Activation = "mexican_hat"
     morlet_frequency: float = 1.75
     input_scale: float = 0.3
-    learning_rate: float = 200.0
-    sigma: float = 0.1
+    learning_rate: float = 500.0
+    sigma: float = 0.01
 
     def __post_init__(self) -> None:
         if not self.n_reservoir >= 1:
