@@ -1,0 +1,197 @@
+"""The ``mms-twin`` command: a thin layer over ``run/``, ``plant/`` and ``io/``.
+
+Exit codes (DESIGN.md): 0 ok; 1 envelope or bound violated under ``--check``; 2 invalid input
+(one line naming the file, the field and what was expected); 3 the simulation diverged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+EXIT_OK, EXIT_ENVELOPE, EXIT_INVALID, EXIT_DIVERGED = 0, 1, 2, 3
+
+
+def _fail(message: str, code: int = EXIT_INVALID) -> int:
+    print(f"mms-twin: error: {message}", file=sys.stderr)
+    return code
+
+
+def _command_line(argv: Sequence[str]) -> str:
+    return "mms-twin " + " ".join(shlex.quote(a) for a in argv)
+
+
+def _load(path: str):
+    from mms_twin.run.scenario import load_scenario
+
+    return load_scenario(path)
+
+
+def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from mms_twin.run.runner import default_out_dir, run_scenario
+
+    scenario = _load(args.scenario)
+    if args.controller:
+        scenario = scenario.with_controller(args.controller)
+    out_dir = Path(args.out) if args.out else default_out_dir(scenario)
+    outcome = run_scenario(
+        scenario,
+        out_dir=out_dir,
+        spawn=args.spawn,
+        connect_url=args.connect,
+        check=args.check,
+        quiet=args.quiet,
+        command=_command_line(argv),
+    )
+    s, m = outcome.summary, outcome.summary["metrics"]
+    print(
+        f"{scenario.name} [{scenario.controller}, {s['plant']}] {s['termination']}: "
+        f"{s['sim_time_s']:.2f} s simulated in {s['wall_time_s']:.2f} s"
+    )
+    print(
+        f"  rms error {m['rms_error']:.3e} rad, max |e| {m['max_abs_error']:.3e} rad, "
+        f"reversal peak {m['reversal_peak_error']:.3e} rad, "
+        f"envelope {'ok' if s['envelope_ok'] else 'VIOLATED'} "
+        f"({m['envelope_violation_fraction']:.2%} of samples outside)"
+    )
+    for key, c in s["bound_checks"].items():
+        print(f"  {key} {c['value']:.3e} <= {c['bound']:.3e}: {'ok' if c['ok'] else 'FAILED'}")
+    if s["message"]:
+        print(f"  {s['message']}", file=sys.stderr)
+    files = [f for f in s["files"].values() if f]
+    print(f"results in {out_dir}/: {', '.join(files)}")
+    if s["files"]["recording"]:
+        print(f"  view: rerun {out_dir / 'recording.rrd'}")
+    return outcome.exit_code
+
+
+def _cmd_validate(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    for path in args.scenarios:
+        scenario = _load(path)
+        print(
+            f"{path}: ok ({scenario.name}: {scenario.controller} on {scenario.plant.kind}, "
+            f"{scenario.duration} s, {scenario.reference.kind} reference"
+            f"{', CI' if scenario.check.ci else ''})"
+        )
+    return EXIT_OK
+
+
+def _cmd_compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from mms_twin.control.registry import CONTROLLER_NAMES
+    from mms_twin.run.compare import compare
+
+    scenario = _load(args.scenario)
+    names = [n.strip() for n in args.controllers.split(",") if n.strip()] if args.controllers else list(CONTROLLER_NAMES)
+    unknown = [n for n in names if n not in CONTROLLER_NAMES]
+    if unknown:
+        return _fail(f"--controllers: unknown {', '.join(unknown)}; expected some of {', '.join(CONTROLLER_NAMES)}")
+    out_dir = Path(args.out) if args.out else Path(os.environ.get("MMS_TWIN_RUNS", "runs")) / f"{scenario.name}-compare"
+    print(f"comparing {', '.join(names)} on {scenario.name} ...")
+    summaries = compare(
+        scenario, names, out_dir=out_dir, jobs=args.jobs, scheduler=args.scheduler,
+        command=_command_line(argv),
+    )
+    print((out_dir / "comparison.md").read_text())
+    print(f"results in {out_dir}/: comparison.json, comparison.md, *.png, one folder per controller")
+    diverged = [n for n, s in summaries.items() if s["termination"] == "diverged"]
+    return EXIT_DIVERGED if diverged else EXIT_OK
+
+
+def _cmd_model(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from mms_twin.plant import model_tools
+    from mms_twin.plant.geometry import GearTrainSpec
+
+    geometry = _load(args.scenario).plant.geometry if getattr(args, "scenario", None) else GearTrainSpec()
+    if args.model_command == "check":
+        print(model_tools.check(geometry))
+    elif args.model_command == "export":
+        path = model_tools.export(args.out)
+        print(f"wrote {path}")
+    elif args.model_command == "identify":
+        from mms_twin.plant.identify import DEFAULT_IDENTIFIED_PATH, identify, write_identified
+
+        report = identify(geometry)
+        print(report.summary() if hasattr(report, "summary") else report.to_dict())
+        if args.write or args.out:
+            path = Path(args.out) if args.out else DEFAULT_IDENTIFIED_PATH
+            write_identified(report, path)
+            print(f"wrote {path}")
+    return EXIT_OK
+
+
+def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from mms_twin.run.bench import bench
+
+    print(bench(seconds=args.seconds, controller=args.controller))
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mms-twin",
+        description="Digital twin of a four-motor servomechanism with contact backlash (MuJoCo), "
+        "the modified-DSC/bias-torque controller and its baselines.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("run", help="run a scenario headlessly and write its result files")
+    p.add_argument("scenario", help="scenario .toml (or a summary.json to re-run)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/<scenario>-<controller>)")
+    p.add_argument("--controller", metavar="NAME", help="override the scenario's controller")
+    live = p.add_mutually_exclusive_group()
+    live.add_argument("--spawn", action="store_true", help="open the Rerun viewer and stream live")
+    live.add_argument("--connect", metavar="URL", help="stream to a running Rerun viewer (rerun+http://host:9876/proxy)")
+    p.add_argument("--check", action="store_true", help="exit 1 if the envelope or a [check] bound is violated")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("validate", help="check scenario files against the schema")
+    p.add_argument("scenarios", nargs="+", metavar="SCENARIO")
+    p.set_defaults(func=_cmd_validate)
+
+    p = sub.add_parser("compare", help="run one scenario per controller and compare them")
+    p.add_argument("scenario")
+    p.add_argument("--controllers", metavar="A,B,...", help="comma-separated names (default: all)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/<scenario>-compare)")
+    p.add_argument("--jobs", type=int, metavar="N", help="local worker processes (default: cores)")
+    p.add_argument("--scheduler", metavar="ADDR", help="Dask scheduler address, to run on a cluster")
+    p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser("model", help="the gear-train model: check, export, identify")
+    msub = p.add_subparsers(dest="model_command", required=True, metavar="ACTION")
+    m = msub.add_parser("check", help="build the model, compare with models/mms4.xml, step it briefly")
+    m.add_argument("--scenario", help="use this scenario's geometry instead of the default")
+    m = msub.add_parser("export", help="regenerate models/mms4.xml from the generator")
+    m.add_argument("--out", metavar="PATH", help="write here instead of models/mms4.xml")
+    m = msub.add_parser("identify", help="measure ratio, free play, mesh stiffness/damping, inertias on the twin")
+    m.add_argument("--scenario", help="use this scenario's geometry instead of the default")
+    m.add_argument("--write", action="store_true", help="write models/mms4.identified.json for scenarios to use")
+    m.add_argument("--out", metavar="PATH", help="write the identification to PATH")
+    p.set_defaults(func=_cmd_model)
+
+    p = sub.add_parser("bench", help="physics and closed-loop speed on this machine, as ratios")
+    p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per measurement")
+    p.add_argument("--controller", default="proposed", help="controller for the closed-loop figures")
+    p.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    from mms_twin.run.scenario import ScenarioError
+
+    try:
+        return args.func(args, argv)
+    except ScenarioError as err:
+        return _fail(str(err))
+    except FileNotFoundError as err:
+        return _fail(f"{err.filename}: no such file")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

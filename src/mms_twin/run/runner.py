@@ -1,0 +1,172 @@
+"""One scenario run end to end: build, loop, metrics, result files, recording.
+
+:func:`run_scenario` is what ``mms-twin run`` calls. It writes ``summary.json``,
+``trace.parquet`` and ``recording.rrd`` into the output directory (DESIGN.md contract), keeps
+what was recorded when the plant diverges, and returns a :class:`RunOutcome` whose ``exit_code``
+follows the CLI contract (0 ok, 1 envelope violated under ``check``, 3 diverged).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mms_twin.io.metrics import compute_metrics
+from mms_twin.io.results import versions, write_results
+from mms_twin.run.build import build_controller, design_model, make_plant, seeds
+from mms_twin.run.faults import FaultSchedule
+from mms_twin.run.loop import LoopResult, Signals, Termination, run_loop
+from mms_twin.run.progress import Progress
+from mms_twin.run.scenario import Scenario
+
+EXIT_OK, EXIT_ENVELOPE, EXIT_INVALID, EXIT_DIVERGED = 0, 1, 2, 3
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOutcome:
+    """Result of :func:`run_scenario`: the summary written, where, and the exit code."""
+
+    summary: dict[str, Any]
+    out_dir: Path
+    exit_code: int
+    trace: dict[str, np.ndarray]
+
+
+def sample_signals(scenario: Scenario) -> Signals:
+    """Reference and envelope on the control grid t_k = k·T, k = 0..n_ticks−1."""
+    t = np.arange(scenario.n_ticks) * scenario.control_period
+    angle, velocity, acceleration = scenario.reference.sample(t)
+    env = scenario.envelope
+    return Signals(
+        time=t,
+        reference_angle=angle,
+        reference_velocity=velocity,
+        reference_acceleration=acceleration,
+        envelope=env.sample(t),
+    )
+
+
+def _bound_checks(scenario: Scenario, metrics: dict[str, float]) -> dict[str, dict[str, Any]]:
+    bounds = {
+        "rms_error": scenario.check.max_rms_error,
+        "max_abs_error": scenario.check.max_abs_error,
+        "reversal_peak_error": scenario.check.max_reversal_peak_error,
+    }
+    return {
+        key: {"value": metrics[key], "bound": bound, "ok": bool(metrics[key] <= bound)}
+        for key, bound in bounds.items()
+        if bound is not None
+    }
+
+
+def run_scenario(
+    scenario: Scenario,
+    *,
+    out_dir: str | Path,
+    spawn: bool = False,
+    connect_url: str | None = None,
+    check: bool = False,
+    quiet: bool = False,
+    command: str | None = None,
+) -> RunOutcome:
+    """Run ``scenario`` and write its result files into ``out_dir`` (created if needed)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    plant_rng, controller_rng = seeds(scenario)
+    plant = make_plant(scenario)
+    design = design_model(scenario)
+    controller = build_controller(scenario, rng=controller_rng)
+    signals = sample_signals(scenario)
+
+    sink = None
+    if scenario.outputs.recording or spawn or connect_url:
+        from mms_twin.io.rerun_sink import RerunSink  # rerun import is slow: only when used
+
+        sink = RerunSink(
+            recording_path=out_dir / "recording.rrd" if scenario.outputs.recording else None,
+            spawn=spawn,
+            connect_url=connect_url,
+            backlash_half_width=design.backlash_half_width,
+            model=getattr(plant, "model", None),
+            display_rate=scenario.outputs.display_rate,
+            recording_id=f"{scenario.name}-{scenario.controller}-seed{scenario.seed}",
+        )
+    progress = Progress(scenario.duration, label=f"{scenario.name}:{scenario.controller}", quiet=quiet)
+
+    def on_chunk(trace, start: int, stop: int) -> None:
+        if sink is not None:
+            sink.send_chunk(trace.as_dict(start, stop))
+        progress.update(stop * scenario.control_period)
+
+    # live viewers want frequent chunks; a file only needs few
+    chunk_ticks = 200 if (spawn or connect_url) else 2000
+    wall_start = time.perf_counter()
+    result: LoopResult = run_loop(
+        plant, controller, signals, rng=plant_rng, faults=FaultSchedule(scenario.faults),
+        on_chunk=on_chunk, chunk_ticks=chunk_ticks,
+    )
+    if sink is not None:
+        sink.close()
+    wall_time = time.perf_counter() - wall_start
+    progress.close()
+
+    trace = result.trace.as_dict()
+    metrics = compute_metrics(
+        trace,
+        backlash_half_width=design.backlash_half_width,
+        steady_start=scenario.check.steady_start,
+        control_period=scenario.control_period,
+    )
+    completed = result.termination is Termination.COMPLETED
+    envelope_ok = completed and metrics["envelope_violation_fraction"] == 0.0
+    bound_checks = _bound_checks(scenario, metrics)
+    checks_ok = envelope_ok and all(c["ok"] for c in bound_checks.values())
+    sim_time = result.ticks * scenario.control_period
+    summary: dict[str, Any] = {
+        "scenario_name": scenario.name,
+        "controller": scenario.controller,
+        "seed": scenario.seed,
+        "plant": scenario.plant.kind,
+        "termination": result.termination.value,
+        "message": result.message,
+        "envelope_ok": envelope_ok,
+        "checks_ok": checks_ok,
+        "bound_checks": bound_checks,
+        "metrics": metrics,
+        "sim_time_s": sim_time,
+        "wall_time_s": wall_time,
+        "real_time_factor": sim_time / wall_time if wall_time > 0 else None,
+        "physics_timestep": plant.physics_timestep,
+        "control_period": scenario.control_period,
+        "design": dataclasses.asdict(design),
+        "files": {
+            "summary": "summary.json",
+            "trace": "trace.parquet" if scenario.outputs.trace else None,
+            "recording": "recording.rrd" if scenario.outputs.recording else None,
+        },
+        "command": command or "mms-twin run " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        "versions": versions(),
+        "scenario": scenario.resolved(),
+    }
+    write_results(out_dir, summary=summary, trace=trace if scenario.outputs.trace else None)
+
+    if result.termination is Termination.DIVERGED:
+        code = EXIT_DIVERGED
+    elif check and not checks_ok:
+        code = EXIT_ENVELOPE
+    else:
+        code = EXIT_OK
+    return RunOutcome(summary=summary, out_dir=out_dir, exit_code=code, trace=trace)
+
+
+def default_out_dir(scenario: Scenario) -> Path:
+    """``runs/<scenario>-<controller>`` under the current directory (or $MMS_TWIN_RUNS)."""
+    root = Path(os.environ.get("MMS_TWIN_RUNS", "runs"))
+    return root / f"{scenario.name}-{scenario.controller}"

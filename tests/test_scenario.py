@@ -1,0 +1,93 @@
+"""Scenario schema: every shipped file validates, unknown keys and bad values are refused with
+file, field and rule named, and a resolved scenario round-trips."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from mms_twin.run.scenario import ScenarioError, load_scenario, parse_scenario
+
+SCENARIOS = sorted((Path(__file__).parents[1] / "scenarios").glob("*.toml"))
+
+
+def test_there_are_scenarios_and_one_default():
+    names = {p.stem for p in SCENARIOS}
+    assert {"paper_sine", "scurve_positioning", "load_disturbance", "wide_backlash", "noisy_encoder"} <= names
+
+
+@pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.stem)
+def test_every_shipped_scenario_validates_and_says_what_it_shows(path):
+    scenario = load_scenario(path)
+    assert scenario.name == path.stem
+    assert path.read_text().lstrip().startswith("#"), "each scenario opens with a comment saying what it shows"
+    assert scenario.controller_params() is not None
+
+
+@pytest.mark.parametrize(
+    "section",
+    ["", "plant", "plant.geometry", "plant.friction_load", "plant.disturbance", "plant.sensors",
+     "design", "reference", "envelope", "outputs", "check"],
+)
+def test_an_unknown_key_in_any_section_is_an_error_naming_it(section):
+    data: dict = {"name": "x"}
+    node = data
+    for part in filter(None, section.split(".")):
+        node = node.setdefault(part, {})
+    if section == "reference":
+        node["kind"] = "sine"
+    node["bogus_key"] = 1
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(data, source="x.toml")
+    field = f"{section}.bogus_key" if section else "bogus_key"
+    assert str(err.value).startswith(f"x.toml: {field}: unknown key")
+
+
+def test_an_unknown_key_in_a_controller_table_is_an_error():
+    with pytest.raises(ScenarioError, match=r"x.toml: controllers.proposed.bogus: unknown key"):
+        parse_scenario({"name": "x", "controllers": {"proposed": {"bogus": 1}}}, source="x.toml")
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"controller": "lqr"}, r"x.toml: controller: must be one of pid, .*got 'lqr'"),
+        ({"duration": -1.0}, r"x.toml: duration: Input should be greater than 0"),
+        ({"control_period": 1.3e-3}, r"x.toml: control_period=0.0013 s must be a whole multiple of plant.geometry.physics_timestep"),
+        ({"reference": {"kind": "square"}}, r"x.toml: reference: unknown kind"),
+        ({"envelope": {"rho0": 1e-3, "rho_inf": 2e-3}}, r"x.toml: envelope: envelope must have rho0 >= rho_inf > 0"),
+        ({"faults": [{"kind": "motor_loss", "start": 1.0, "motor": "motor9"}]}, r"x.toml: faults.0: faults\[\].motor must be one of"),
+        ({"plant": {"kind": "rig"}}, r"x.toml: plant.kind: Input should be 'twin' or 'lumped'"),
+    ],
+)
+def test_bad_values_name_the_field_and_the_rule(data, message):
+    with pytest.raises(ScenarioError, match=message):
+        parse_scenario({"name": "x", **data}, source="x.toml")
+
+
+def test_bad_toml_and_missing_files_are_one_line_errors(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("duration = = 3\n")
+    with pytest.raises(ScenarioError, match=r"bad.toml: not valid TOML"):
+        load_scenario(bad)
+    with pytest.raises(ScenarioError, match=r"nope.toml: no such file"):
+        load_scenario(tmp_path / "nope.toml")
+
+
+def test_resolved_scenario_round_trips_through_a_summary(tmp_path):
+    scenario = load_scenario(SCENARIOS[0])
+    summary = tmp_path / "summary.json"
+    summary.write_text(json.dumps({"scenario": scenario.resolved()}))
+    again = load_scenario(summary)
+    assert again.resolved() == scenario.resolved()
+    assert again.controller_params() == scenario.controller_params()
+
+
+def test_defaults_fill_every_section():
+    scenario = parse_scenario({"name": "x"})
+    resolved = scenario.resolved()
+    for key in ("plant", "design", "reference", "envelope", "controllers", "outputs", "check"):
+        assert key in resolved
+    assert resolved["controllers"].keys() == {"proposed"}
