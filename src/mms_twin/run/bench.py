@@ -63,7 +63,7 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     substeps = int(round(period / geometry.physics_timestep))
 
     bare = bare_physics_rate(geometry, seconds=seconds)
-    bare_period = substeps / bare["steps_per_s"]
+    bare_period = substeps / bare["steps_per_second"]
     twin_period = _open_loop_period(scenario)
     closed_period, result = _closed_loop_period(scenario)
     ctrl_tick = tick_cost(controller, n_ticks=2000)
@@ -82,7 +82,7 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     lumped_closed, _ = _closed_loop_period(lumped)
 
     rows = [
-        ("bare mj_step", f"{bare['steps_per_s']:,.0f} steps/s", f"{bare['real_time_factor']:.2f}x real time"),
+        ("bare mj_step", f"{bare['steps_per_second']:,.0f} steps/s", f"{bare['real_time_factor']:.2f}x real time"),
         ("twin plant, open loop", f"{twin_period * 1e6:.0f} us/period", f"{period / twin_period:.2f}x real time"),
         (f"closed loop twin + {controller}", f"{closed_period * 1e6:.0f} us/tick", f"{period / closed_period:.2f}x real time"),
         (f"{controller} tick alone", f"{ctrl_tick * 1e6:.1f} us/tick", f"{ctrl_tick / twin_period:.1%} of a twin period"),

@@ -53,6 +53,17 @@ def sample_signals(scenario: Scenario) -> Signals:
     )
 
 
+def _view_model(plant, scenario: Scenario):
+    """The MuJoCo model to draw in the 3D view: the twin's own, or for the lumped plant the
+    model built from the same geometry (display only; it steps nothing)."""
+    model = getattr(plant, "model", None)
+    if model is None:
+        from mms_twin.plant.mjcf import build_model
+
+        model = build_model(scenario.plant.geometry)
+    return model
+
+
 def _bound_checks(scenario: Scenario, metrics: dict[str, float]) -> dict[str, dict[str, Any]]:
     bounds = {
         "rms_error": scenario.check.max_rms_error,
@@ -94,7 +105,7 @@ def run_scenario(
             spawn=spawn,
             connect_url=connect_url,
             backlash_half_width=design.backlash_half_width,
-            model=getattr(plant, "model", None),
+            model=_view_model(plant, scenario),
             display_rate=scenario.outputs.display_rate,
             recording_id=f"{scenario.name}-{scenario.controller}-seed{scenario.seed}",
         )
