@@ -79,11 +79,14 @@ def tick_cost(
     design: DesignModel = DEFAULT_DESIGN,
     control_period: float = 1.0e-3,
     seed: int = 0,
+    repeats: int = 3,
 ) -> float:
-    """Mean wall time of one ``step`` of controller ``name``, s per tick.
+    """Wall time of one ``step`` of controller ``name``, s per tick (best of ``repeats``).
 
-    Builds the controller, runs one warm-up pass (numba compilation, caches), resets it and
-    times ``n_ticks`` steps over pre-built synthetic inputs (:func:`synthetic_inputs`).
+    Builds the controller, runs one warm-up pass (numba compilation, caches), then ``repeats``
+    times resets it and times ``n_ticks`` steps over pre-built synthetic inputs
+    (:func:`synthetic_inputs`); returns the fastest mean (as ``timeit`` does: the other runs
+    measure the machine's other load, not the controller).
 
     Parameters
     ----------
@@ -99,6 +102,8 @@ def tick_cost(
         s.
     seed : int
         Seed of the controller's generator.
+    repeats : int
+        Timed passes, >= 1.
     """
     if not n_ticks >= 1:
         raise ValueError(f"n_ticks must be >= 1, got {n_ticks}")
@@ -108,12 +113,15 @@ def tick_cost(
     inputs = synthetic_inputs(n_ticks, design=design, control_period=control_period)
     for m, r in inputs[: min(200, n_ticks)]:
         controller.step(m, r)
-    controller.reset()
     step = controller.step
-    start = time.perf_counter()
-    for m, r in inputs:
-        step(m, r)
-    return (time.perf_counter() - start) / n_ticks
+    best = math.inf
+    for _ in range(max(1, repeats)):
+        controller.reset()
+        start = time.perf_counter()
+        for m, r in inputs:
+            step(m, r)
+        best = min(best, (time.perf_counter() - start) / n_ticks)
+    return best
 
 
 __all__ = ["DEFAULT_DESIGN", "synthetic_inputs", "tick_cost"]

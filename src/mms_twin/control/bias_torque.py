@@ -42,12 +42,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
 from pydantic import ConfigDict
 
-from mms_twin.control.ppf import PPFParams, rho, transform_scalar
+from mms_twin.control.ppf import PPFParams, rho
 
 PAIR_SIGNS: tuple[float, float, float, float] = (1.0, 1.0, -1.0, -1.0)
 """s_i of METHOD §5: motors 1–2 push +, motors 3–4 push −."""
@@ -191,11 +192,12 @@ class AdaptiveBiasTorque:
         self.funnel_radius = self.rho0
         self.funnel_clipped = 0.0
         self.omega = np.zeros(4)
+        self.omega_list = [0.0, 0.0, 0.0, 0.0]
         self._t_switch = -math.inf
         self._t_on = 0.0
         self._seated = [False] * 4
 
-    def _switch(self, time: float, z: npt.NDArray[np.float64], demand: float) -> None:
+    def _switch(self, time: float, z: Sequence[float], demand: float) -> None:
         p = self.params
         mag = abs(demand)
         flank = 1.0 if demand >= 0.0 else -1.0
@@ -226,14 +228,16 @@ class AdaptiveBiasTorque:
             self._t_switch = time
             self._t_on = time
 
-    def update(self, time: float, z: npt.NDArray[np.float64], demand: float) -> npt.NDArray[np.float64]:
+    def update(self, time: float, z: Sequence[float], demand: float) -> npt.NDArray[np.float64]:
         """One control tick; returns ω (shape (4,), N·m load side, Σω = 0).
+
+        ``omega_list`` holds the same four values as plain floats (the DSC's hot path).
 
         Parameters
         ----------
         time : float
             Controller clock, s.
-        z : ndarray, shape (4,)
+        z : sequence of 4 floats or ndarray, shape (4,)
             Measured z_i = θ_i − θ_m, rad, load side.
         demand : float
             T*, demanded total mesh torque on the load, N·m (METHOD §4 step 2).
@@ -253,28 +257,36 @@ class AdaptiveBiasTorque:
         pushes = [0.0, 0.0, 0.0, 0.0]
         xi_sum = 0.0
         clipped = 0.0
-        lo = -f.delta_lower + _FUNNEL_MARGIN
-        hi = f.delta_upper - _FUNNEL_MARGIN
+        d_lo = f.delta_lower
+        d_hi = f.delta_upper
+        lo = -d_lo + _FUNNEL_MARGIN
+        hi = d_hi - _FUNNEL_MARGIN
+        offset = self.alpha + delta_b
+        gain = p.gain
         for i in range(4):
-            s = PAIR_SIGNS[i]
-            eta = (s * float(z[i]) - self.alpha - delta_b) / r
-            if eta < lo or eta > hi:
-                clipped = 1.0
-            xi = transform_scalar(eta, f.delta_lower, f.delta_upper, _FUNNEL_MARGIN)
+            eta = (PAIR_SIGNS[i] * z[i] - offset) / r
+            if eta < lo:
+                eta, clipped = lo, 1.0
+            elif eta > hi:
+                eta, clipped = hi, 1.0
+            # ξ(η) of ppf.transform_scalar, inlined (hot path)
+            xi = 0.5 * (math.log(eta + d_lo) - math.log(d_hi - eta))
             xi_sum += xi
-            push = t_hat - p.gain * xi
+            push = t_hat - gain * xi
             pushes[i] = push if push > 0.0 else 0.0
         self.funnel_clipped = clipped if beta > 0 else 0.0
         if beta > 0.0:
             group = 0.5 * (pushes[0] + pushes[1] + pushes[2] + pushes[3])
             pos = pushes[0] + pushes[1]
             neg = pushes[2] + pushes[3]
-            w = np.empty(4)
+            w = [0.0, 0.0, 0.0, 0.0]
             for i, total in ((0, pos), (1, pos), (2, neg), (3, neg)):
                 share = pushes[i] / total if total > 0.0 else 0.5
                 w[i] = beta * PAIR_SIGNS[i] * group * share
-            self.omega = w
+            self.omega_list = w
+            self.omega = np.array(w)
         else:
+            self.omega_list = [0.0, 0.0, 0.0, 0.0]
             self.omega = np.zeros(4)
         # Preload adaptation (Euler), projected onto [0, max_preload].
         rate = p.adaptation_rate * (beta * (-xi_sum) - p.leakage * t_hat)
@@ -306,15 +318,16 @@ class ConstantBiasTorque:
         self.funnel_radius = 0.0
         self.funnel_clipped = 0.0
         self.omega = np.array(PAIR_SIGNS) * self.params.torque
+        self.omega_list = self.omega.tolist()
 
-    def update(self, time: float, z: npt.NDArray[np.float64], demand: float) -> npt.NDArray[np.float64]:
+    def update(self, time: float, z: Sequence[float], demand: float) -> npt.NDArray[np.float64]:
         """Returns ω = s·T_b (shape (4,), N·m load side); the arguments are unused.
 
         Parameters
         ----------
         time : float
             Controller clock, s.
-        z : ndarray, shape (4,)
+        z : sequence of 4 floats or ndarray, shape (4,)
             Measured z_i, rad.
         demand : float
             T*, N·m.

@@ -159,29 +159,6 @@ def chd_advance(
     return x1, x2
 
 
-@njit(cache=True)
-def _chd_advance_many(
-    x1: npt.NDArray[np.float64],
-    x2: npt.NDArray[np.float64],
-    v_prev: npt.NDArray[np.float64],
-    v: npt.NDArray[np.float64],
-    period: float,
-    n_sub: int,
-    eps: float,
-    a1: float,
-    a2: float,
-    b1: float,
-    b2: float,
-    p: float,
-    q: float,
-) -> None:
-    for i in range(x1.shape[0]):
-        x1[i], x2[i] = chd_advance(
-            x1[i], x2[i], v_prev[i], v[i], period, n_sub, eps, a1, a2, b1, b2, p, q
-        )
-        v_prev[i] = v[i]
-
-
 class ContinuousHybridDifferentiator:
     """Bank of ``n_channels`` independent CHDs sharing one set of gains.
 
@@ -220,28 +197,28 @@ class ContinuousHybridDifferentiator:
             params.p,
             params.q,
         )
-        self._x1 = np.zeros(self.n_channels)
-        self._x2 = np.zeros(self.n_channels)
-        self._v_prev = np.zeros(self.n_channels)
+        # State as plain lists of floats: the scalar hot path avoids numpy element access.
+        self._x1 = [0.0] * self.n_channels
+        self._x2 = [0.0] * self.n_channels
+        self._v_prev = [0.0] * self.n_channels
         self._started = [False] * self.n_channels
-        self.reset()
 
     def reset(self) -> None:
         """Forget the state: the next update restarts every channel at rest on its input."""
-        self._x1[:] = 0.0
-        self._x2[:] = 0.0
-        self._v_prev[:] = 0.0
+        self._x1 = [0.0] * self.n_channels
+        self._x2 = [0.0] * self.n_channels
+        self._v_prev = [0.0] * self.n_channels
         self._started = [False] * self.n_channels
 
     @property
     def value(self) -> npt.NDArray[np.float64]:
-        """x1 of every channel (copy), shape (n_channels,)."""
-        return self._x1.copy()
+        """x1 of every channel, shape (n_channels,)."""
+        return np.array(self._x1)
 
     @property
     def derivative(self) -> npt.NDArray[np.float64]:
-        """x2 of every channel (copy), shape (n_channels,), input unit per second."""
-        return self._x2.copy()
+        """x2 of every channel, shape (n_channels,), input unit per second."""
+        return np.array(self._x2)
 
     def update(
         self, values: npt.ArrayLike
@@ -253,15 +230,10 @@ class ContinuousHybridDifferentiator:
         values : array_like, shape (n_channels,)
             Current input of every channel, in the input's unit.
         """
-        v = np.asarray(values, dtype=np.float64).reshape(self.n_channels)
+        v = np.asarray(values, dtype=np.float64).reshape(self.n_channels).tolist()
         for i in range(self.n_channels):
-            if not self._started[i]:
-                self._x1[i] = v[i]
-                self._x2[i] = 0.0
-                self._v_prev[i] = v[i]
-                self._started[i] = True
-        _chd_advance_many(self._x1, self._x2, self._v_prev, v, *self._gains)
-        return self._x1.copy(), self._x2.copy()
+            self.update_channel(i, v[i])
+        return self.value, self.derivative
 
     def update_channel(self, channel: int, value: float) -> tuple[float, float]:
         """Feed one channel's current input (float); return its (x1, x2) as floats.

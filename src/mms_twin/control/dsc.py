@@ -79,9 +79,9 @@ class BiasLaw(Protocol):
 
     def reset(self) -> None: ...
 
-    def update(
-        self, time: float, z: npt.NDArray[np.float64], demand: float
-    ) -> npt.NDArray[np.float64]: ...
+    omega_list: list[float]
+
+    def update(self, time: float, z: list[float], demand: float) -> npt.NDArray[np.float64]: ...
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -325,13 +325,17 @@ class DynamicSurfaceController:
         ji = d.motor_inertia
         filt = self.filters.update_channel
 
-        theta = measurement.motor_angles / n
-        omega_motor = measurement.motor_velocities / n
+        # Plain floats from here on: tiny numpy calls cost more than the arithmetic.
+        phi = measurement.motor_angles.tolist()
+        dphi = measurement.motor_velocities.tolist()
+        inv_n = 1.0 / n
         x1 = float(measurement.load_angle)
         x2 = float(measurement.load_velocity)
-        x3 = float(theta.mean())
-        x4 = float(omega_motor.mean())
-        z = theta - x1
+        theta = [a * inv_n for a in phi]
+        omega_motor = [w * inv_n for w in dphi]
+        x3 = 0.25 * (theta[0] + theta[1] + theta[2] + theta[3])
+        x4 = 0.25 * (omega_motor[0] + omega_motor[1] + omega_motor[2] + omega_motor[3])
+        z = [th - x1 for th in theta]
 
         # Step 1 (METHOD §4.1).
         e1 = x1 - reference.angle
@@ -351,9 +355,11 @@ class DynamicSurfaceController:
             self._demand_lp = demand
         self._demand_lp += self._sign_gain * (demand - self._demand_lp)
         demand_lp = self._demand_lp
-        if self.bias is not None:
-            omega = self.bias.update(measurement.time, z, demand_lp)
-            beta = self.bias.beta
+        bias = self.bias
+        if bias is not None:
+            bias.update(measurement.time, z, demand_lp)
+            omega = bias.omega_list
+            beta = bias.beta
         else:
             omega = None
             beta = 0.0
@@ -372,26 +378,37 @@ class DynamicSurfaceController:
         zm[1] = min(max(a3f / vs, -1.0), 1.0)
         f_motor = self.wesn_motor.step(zm, e4)
         if self.mesh_torque_mode == "measured":
-            dz = omega_motor - x2
-            mesh = np.where(z > alpha, k * (z - alpha), np.where(z < -alpha, k * (z + alpha), 0.0))
-            mesh = mesh + d.mesh_damping * dz * (np.abs(z) >= alpha)
-            t_hat = float(mesh.mean())
+            c = d.mesh_damping
+            total = 0.0
+            for zi, wi in zip(z, omega_motor):
+                if zi > alpha:
+                    total += k * (zi - alpha) + c * (wi - x2)
+                elif zi < -alpha:
+                    total += k * (zi + alpha) + c * (wi - x2)
+            t_hat = 0.25 * total
         else:
             t_hat = 0.25 * demand
         v = ji * (a3r - p.k4 * e4 - e3) + t_hat + f_motor
-        # Step 5 (§4.5).
-        u = np.full(4, v)
-        if omega is not None:
-            u = u + omega
-        if p.sync_gain > 0.0:
-            u = u - p.sync_gain * (omega_motor - x4)
-        tau = u / n
+        # Step 5 (§4.5): u_i = v + ω_i − k_s·(θ̇_i − x4), τ_i = u_i/n clipped.
+        ks = p.sync_gain
         limit = d.torque_limit
-        saturated = 1.0 if float(np.max(np.abs(tau))) > limit else 0.0
-        if saturated:
-            tau = np.clip(tau, -limit, limit)
-        bias_motor = np.zeros(4) if omega is None else omega / n
-        bias = self.bias
+        saturated = 0.0
+        tau = [0.0, 0.0, 0.0, 0.0]
+        for i in range(4):
+            u = v
+            if omega is not None:
+                u += omega[i]
+            if ks > 0.0:
+                u -= ks * (omega_motor[i] - x4)
+            t = u * inv_n
+            if t > limit:
+                t, saturated = limit, 1.0
+            elif t < -limit:
+                t, saturated = -limit, 1.0
+            tau[i] = t
+        bias_motor = (
+            np.zeros(4) if omega is None else np.array([w * inv_n for w in omega])
+        )
         values = (
             e1, e2, e3, e4,
             a1, a1f, a1r, a2, a2f, a2r, a3, a3f, a3r,
@@ -405,7 +422,7 @@ class DynamicSurfaceController:
             saturated,
         )  # fmt: skip
         return ControlOutput(
-            motor_torque=tau,
+            motor_torque=np.array(tau),
             bias_torque=bias_motor,
             signals=dict(zip(SIGNAL_NAMES, values)),
         )

@@ -174,7 +174,7 @@ def _wesn_tick(
     act_code: int,
     omega0: float,
     learn: bool,
-) -> float:
+) -> tuple[float, float]:
     n = x.shape[0]
     m = z.shape[0]
     for i in range(n):
@@ -189,12 +189,14 @@ def _wesn_tick(
         else:
             x_new[i] = math.cos(omega0 * s) * g
     out = 0.0
+    norm2 = 0.0
     for i in range(n):
         x[i] = x_new[i]
         if learn:
             w_hat[i] = w_hat[i] * leak - gain_dt * x[i] * error
         out += w_hat[i] * x[i]
-    return out
+        norm2 += w_hat[i] * w_hat[i]
+    return out, math.sqrt(norm2)
 
 
 class WaveletEchoStateNetwork:
@@ -251,12 +253,14 @@ class WaveletEchoStateNetwork:
         self._scratch = np.zeros(n)
         self._weights = np.zeros(n)
         self._output = 0.0
+        self._norm = 0.0
 
     def reset(self) -> None:
         """Reservoir state and output weights back to zero; the reservoir draw is kept."""
         self._state[:] = 0.0
         self._weights[:] = 0.0
         self._output = 0.0
+        self._norm = 0.0
 
     @property
     def state(self) -> npt.NDArray[np.float64]:
@@ -270,8 +274,8 @@ class WaveletEchoStateNetwork:
 
     @property
     def weight_norm(self) -> float:
-        """‖Ŵ‖₂, N·m."""
-        return float(np.sqrt(np.dot(self._weights, self._weights)))
+        """‖Ŵ‖₂ after the last step, N·m."""
+        return self._norm
 
     @property
     def output(self) -> float:
@@ -297,7 +301,7 @@ class WaveletEchoStateNetwork:
         """
         if not self.params.enabled:
             return 0.0
-        self._output = _wesn_tick(
+        self._output, self._norm = _wesn_tick(
             self._state,
             self._scratch,
             self.input_weights,
