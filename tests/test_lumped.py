@@ -3,6 +3,7 @@ friction and disturbances in the compiled loop, limits, timing checks, determini
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -42,12 +43,6 @@ def _plant(params: LumpedParams = TWIN_LIKE, **overrides) -> LumpedPlant:
     return LumpedPlant(params, **kwargs)
 
 
-def _replace(params: LumpedParams, **changes) -> LumpedParams:
-    fields = {f: getattr(params, f) for f in params.__dataclass_fields__}
-    fields.update(changes)
-    return LumpedParams(**fields)
-
-
 def _energy(plant: LumpedPlant) -> float:
     """Kinetic + mesh potential energy, J (load-referred; the dead-zone spring stores k·D_α²/2)."""
     p = plant.params
@@ -74,7 +69,7 @@ def test_zero_backlash_stiff_mesh_reproduces_the_rigid_gearless_reference():
     exactly under the zero-order hold. The remaining difference is the mesh deflection
     (~T/k ≈ 1e-5 rad), so 1e-4 of the travel is tight yet far below what one wrong inertia
     or a gear-ratio slip would give (≥ 4 % of it)."""
-    params = _replace(TWIN_LIKE, backlash_half_width=0.0)
+    params = dataclasses.replace(TWIN_LIKE, backlash_half_width=0.0)
     plant = _plant(params)
     plant.reset(np.random.default_rng(0))
     amp = np.array([1.0, 2.0, -0.5, 1.5])  # unequal: the meshes must share the load
@@ -101,7 +96,7 @@ def test_zero_backlash_stiff_mesh_reproduces_the_rigid_gearless_reference():
 def test_free_play_of_one_motor_with_the_load_held_is_two_alpha():
     """Load held by a huge inertia; motor 1 creeps slowly (viscous bearing) to one flank, then
     the other. Between its two rest positions lies 2α plus the elastic deflection 2·n·τ/k."""
-    params = _replace(TWIN_LIKE, load_inertia=1e6, motor_damping=1.0)
+    params = dataclasses.replace(TWIN_LIKE, load_inertia=1e6, motor_damping=1.0)
     plant = _plant(params)
     plant.reset(np.random.default_rng(0))
     tau = 0.01
@@ -134,7 +129,7 @@ def _kick_then_coast(plant: LumpedPlant, n_coast: int) -> np.ndarray:
 
 
 def test_unforced_damped_train_never_gains_energy_and_loses_it():
-    params = _replace(TWIN_LIKE, mesh_damping=20.0, motor_damping=0.01, load_damping=0.01)
+    params = dataclasses.replace(TWIN_LIKE, mesh_damping=20.0, motor_damping=0.01, load_damping=0.01)
     e = _kick_then_coast(_plant(params), 3000)
     assert e[0] > 0.1
     assert np.max(np.diff(e)) <= 1e-6 * e[0]
@@ -144,7 +139,7 @@ def test_unforced_damped_train_never_gains_energy_and_loses_it():
 def test_undamped_train_keeps_its_energy():
     """No damping anywhere: the symplectic step keeps the energy within a fraction of a per cent
     over 3000 mesh periods of impacts (explicit Euler would grow it without bound)."""
-    params = _replace(TWIN_LIKE, mesh_damping=0.0)
+    params = dataclasses.replace(TWIN_LIKE, mesh_damping=0.0)
     e = _kick_then_coast(_plant(params), 3000)
     assert np.max(np.abs(e / e[0] - 1.0)) < 0.01
 
@@ -194,7 +189,7 @@ def test_torque_limit_clips_the_command():
 def test_motor_friction_in_the_loop_sets_the_motor_side_steady_speed(model):
     """A free motor (gap wider than its travel) under τ > T_c settles at φ̇ = (τ − T_c)/b,
     motor side: the friction is evaluated on the motor side inside the compiled loop."""
-    params = _replace(TWIN_LIKE, backlash_half_width=100.0)
+    params = dataclasses.replace(TWIN_LIKE, backlash_half_width=100.0)
     friction = FrictionSpec(model=model, coulomb=0.05, static=0.08, viscous=0.01)
     plant = _plant(params, friction_motor=friction)
     plant.reset(np.random.default_rng(0))
@@ -208,7 +203,7 @@ def test_motor_friction_in_the_loop_sets_the_motor_side_steady_speed(model):
 
 
 def test_load_friction_and_extra_load_torque_set_the_load_steady_speed():
-    params = _replace(TWIN_LIKE, backlash_half_width=100.0, load_inertia=0.1)
+    params = dataclasses.replace(TWIN_LIKE, backlash_half_width=100.0, load_inertia=0.1)
     friction = FrictionSpec(model="stribeck", coulomb=0.5, static=0.8, viscous=0.25)
     plant = _plant(params, friction_load=friction)
     plant.reset(np.random.default_rng(0))
