@@ -70,8 +70,20 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 
 def _cmd_validate(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    if args.reference:
+        from mms_twin.run.schema_doc import scenario_reference
+
+        print(scenario_reference(), end="")
+        return EXIT_OK
+    if not args.scenarios:
+        return _fail("validate: give one or more SCENARIO files (or --reference)")
     for path in args.scenarios:
         scenario = _load(path)
+        if args.resolved:
+            import json
+
+            print(json.dumps(scenario.resolved(), indent=2))
+            continue
         print(
             f"{path}: ok ({scenario.name}: {scenario.controller} on {scenario.plant.kind}, "
             f"{scenario.duration} s, {scenario.reference.kind} reference"
@@ -150,7 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("validate", help="check scenario files against the schema")
-    p.add_argument("scenarios", nargs="+", metavar="SCENARIO")
+    p.add_argument("scenarios", nargs="*", metavar="SCENARIO")
+    p.add_argument("--resolved", action="store_true", help="print every value the file resolves to (JSON)")
+    p.add_argument("--reference", action="store_true", help="print the reference of every scenario key (Markdown)")
     p.set_defaults(func=_cmd_validate)
 
     p = sub.add_parser("compare", help="run one scenario per controller and compare them")

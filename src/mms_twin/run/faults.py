@@ -49,7 +49,17 @@ def _check_motor(motor: str) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class LoadTorqueFault:
-    """External load torque ``torque`` N·m on [start, end) s."""
+    """External load torque ``torque`` N·m on [start, end) s.
+
+    Attributes
+    ----------
+    start : float
+        s, the fault acts from here.
+    end : float or None
+        s, the fault ends here (omitted: lasts to the end of the run).
+    torque : float
+        N·m, load side, + along +load_angle.
+    """
 
     __pydantic_config__ = _FORBID
     kind: Literal["load_torque"]
@@ -63,7 +73,17 @@ class LoadTorqueFault:
 
 @dataclasses.dataclass(frozen=True)
 class MotorLossFault:
-    """Drive ``motor`` delivers no torque on [start, end) s."""
+    """Drive ``motor`` delivers no torque on [start, end) s.
+
+    Attributes
+    ----------
+    start : float
+        s, the fault acts from here.
+    end : float or None
+        s, the fault ends here (omitted: lasts to the end of the run).
+    motor : str
+        motor1..motor4.
+    """
 
     __pydantic_config__ = _FORBID
     kind: Literal["motor_loss"]
@@ -78,7 +98,19 @@ class MotorLossFault:
 
 @dataclasses.dataclass(frozen=True)
 class MotorGainFault:
-    """Drive ``motor`` delivers ``gain`` × command on [start, end) s."""
+    """Drive ``motor`` delivers ``gain`` × command on [start, end) s.
+
+    Attributes
+    ----------
+    start : float
+        s, the fault acts from here.
+    end : float or None
+        s, the fault ends here (omitted: lasts to the end of the run).
+    motor : str
+        motor1..motor4.
+    gain : float
+        Factor on the commanded torque, >= 0.
+    """
 
     __pydantic_config__ = _FORBID
     kind: Literal["motor_gain"]
@@ -96,7 +128,17 @@ class MotorGainFault:
 
 @dataclasses.dataclass(frozen=True)
 class EncoderFreezeFault:
-    """Encoder ``sensor`` repeats its last reading on [start, end) s."""
+    """Encoder ``sensor`` repeats its last reading on [start, end) s.
+
+    Attributes
+    ----------
+    start : float
+        s, the fault acts from here.
+    end : float or None
+        s, the fault ends here (omitted: lasts to the end of the run).
+    sensor : str
+        "load" or motor1..motor4.
+    """
 
     __pydantic_config__ = _FORBID
     kind: Literal["encoder_freeze"]

@@ -42,7 +42,19 @@ def _positive(section: str, name: str, value: float) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class SineReference:
-    """y_d = offset + amplitude·sin(2π·frequency·t + phase); rad, Hz, rad."""
+    """y_d = offset + amplitude·sin(2π·frequency·t + phase).
+
+    Attributes
+    ----------
+    amplitude : float
+        A, rad.
+    frequency : float
+        f, Hz.
+    phase : float
+        φ, rad.
+    offset : float
+        rad.
+    """
 
     __pydantic_config__ = _FORBID
     kind: Literal["sine"] = "sine"
@@ -66,7 +78,19 @@ class SineReference:
 
 @dataclasses.dataclass(frozen=True)
 class MultiSineReference:
-    """y_d = offset + Σ_j A_j·sin(2π f_j t + φ_j); lists of equal length (rad, Hz, rad)."""
+    """y_d = offset + Σ_j A_j·sin(2π f_j t + φ_j).
+
+    Attributes
+    ----------
+    amplitudes : list of float
+        A_j, rad.
+    frequencies : list of float
+        f_j, Hz, same length.
+    phases : list of float
+        φ_j, rad, same length or empty (all zero).
+    offset : float
+        rad.
+    """
 
     __pydantic_config__ = _FORBID
     kind: Literal["multisine"] = "multisine"
@@ -107,7 +131,17 @@ class MultiSineReference:
 class SCurveReference:
     """Point-to-point moves through ``positions`` (rad), one move starting at each of
     ``move_starts`` (s) and lasting ``move_time`` (s); minimum-jerk profile
-    s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ (Flash & Hogan 1985), so ẏ_d and ÿ_d are continuous."""
+    s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ (Flash & Hogan 1985), so ẏ_d and ÿ_d are continuous.
+
+    Attributes
+    ----------
+    positions : list of float
+        Rest positions, rad: the start, then one per move.
+    move_starts : list of float
+        Start time of each move, s, at least ``move_time`` apart.
+    move_time : float
+        Duration of each move, s.
+    """
 
     __pydantic_config__ = _FORBID
     kind: Literal["scurve"] = "scurve"
@@ -151,7 +185,17 @@ class RampHoldReference:
     after the last, corners rounded by a centred moving average of width ``blend`` (s).
 
     With the moving average M_b, y_d = M_b[y], ẏ_d = (y(t+b/2) − y(t−b/2))/b and
-    ÿ_d = (ẏ(t+b/2) − ẏ(t−b/2))/b, all exact for piecewise-linear y."""
+    ÿ_d = (ẏ(t+b/2) − ẏ(t−b/2))/b, all exact for piecewise-linear y.
+
+    Attributes
+    ----------
+    times : list of float
+        Waypoint times, s, increasing by at least ``blend``.
+    angles : list of float
+        Waypoint angles, rad.
+    blend : float
+        Corner rounding width, s.
+    """
 
     __pydantic_config__ = _FORBID
     kind: Literal["ramp_hold"] = "ramp_hold"

@@ -49,7 +49,17 @@ class ScenarioError(ValueError):
 class EnvelopeSpec:
     """Prescribed envelope of the load error, ρ_env(t) = (ρ0 − ρ∞)·e^{−l·t} + ρ∞ (rad, rad, 1/s).
 
-    CI passes a run only if |e(t)| < ρ_env(t) at every sample (METHOD.md §7)."""
+    CI passes a run only if |e(t)| < ρ_env(t) at every sample (METHOD.md §7).
+
+    Attributes
+    ----------
+    rho0 : float
+        ρ0, envelope at t = 0, rad.
+    rho_inf : float
+        ρ∞, steady envelope, rad.
+    decay : float
+        l, decay rate, 1/s.
+    """
 
     __pydantic_config__ = ConfigDict(extra="forbid")
     rho0: float = 0.05
@@ -73,7 +83,10 @@ class PlantConfig(BaseModel):
     """``[plant]``: which plant steps the run, and everything physical about it."""
 
     model_config = _MODEL
-    kind: Literal["twin", "lumped"] = "twin"
+    kind: Literal["twin", "lumped"] = Field(
+        "twin", description='"twin": MuJoCo with tooth contact; "lumped": the dead-zone model of '
+        "METHOD.md §1 with parameters identified on the twin"
+    )
     torque_limit: float = Field(5.0, gt=0, description="motor torque limit, N·m, motor side")
     penetration_limit: float | None = Field(
         None, gt=0, description="tooth penetration that counts as divergence, m (twin only; "
@@ -91,19 +104,22 @@ class DesignConfig(BaseModel):
     geometry; the scales let a study detune the model (1.0 = as identified)."""
 
     model_config = _MODEL
-    source: Literal["identified"] = "identified"
-    load_inertia_scale: float = Field(1.0, gt=0)
-    motor_inertia_scale: float = Field(1.0, gt=0)
-    mesh_stiffness_scale: float = Field(1.0, gt=0)
-    backlash_scale: float = Field(1.0, ge=0)
+    source: Literal["identified"] = Field(
+        "identified", description="where the nominal model comes from: identification on the "
+        "twin of this geometry (models/mms4.identified.json for the default one)"
+    )
+    load_inertia_scale: float = Field(1.0, gt=0, description="factor on the identified J_m the controller assumes")
+    motor_inertia_scale: float = Field(1.0, gt=0, description="factor on the identified J_i")
+    mesh_stiffness_scale: float = Field(1.0, gt=0, description="factor on the identified k")
+    backlash_scale: float = Field(1.0, ge=0, description="factor on the identified alpha")
 
 
 class OutputsConfig(BaseModel):
     """``[outputs]``: what a run writes besides ``summary.json``."""
 
     model_config = _MODEL
-    trace: bool = True
-    recording: bool = True
+    trace: bool = Field(True, description="write trace.parquet (one row per control tick)")
+    recording: bool = Field(True, description="write recording.rrd for the Rerun viewer")
     display_rate: float = Field(30.0, gt=0, description="3D view frame rate, Hz")
 
 
@@ -111,23 +127,27 @@ class CheckConfig(BaseModel):
     """``[check]``: CI marking and the bounds ``--check`` and the CI test enforce."""
 
     model_config = _MODEL
-    ci: bool = False
+    ci: bool = Field(False, description="run to the end in CI, which asserts the envelope and bounds")
     steady_start: float = Field(1.0, ge=0, description="start of the steady window, s")
-    max_rms_error: float | None = Field(None, gt=0)
-    max_abs_error: float | None = Field(None, gt=0)
-    max_reversal_peak_error: float | None = Field(None, gt=0)
+    max_rms_error: float | None = Field(None, gt=0, description="bound on metrics.rms_error, rad")
+    max_abs_error: float | None = Field(None, gt=0, description="bound on metrics.max_abs_error, rad")
+    max_reversal_peak_error: float | None = Field(
+        None, gt=0, description="bound on metrics.reversal_peak_error, rad"
+    )
 
 
 class Scenario(BaseModel):
     """A whole run: plant, sensors, disturbances, reference, controller, envelope, faults."""
 
     model_config = _MODEL
-    name: str
-    description: str = ""
+    name: str = Field(description="scenario name (default: the file's stem); names the output folder")
+    description: str = Field("", description="one line saying what the scenario shows")
     duration: float = Field(10.0, gt=0, description="simulated time, s")
     control_period: float = Field(1.0e-3, gt=0, description="s")
-    seed: int = Field(0, ge=0)
-    controller: str = "proposed"
+    seed: int = Field(0, ge=0, description="master seed: sensor noise, disturbance phases and "
+                      "reservoirs all derive from it")
+    controller: str = Field("proposed", description="controller that runs: pid, dsc-fof, dsc-chd, "
+                            "dsc-chd-cbias or proposed")
     plant: PlantConfig = PlantConfig()
     design: DesignConfig = DesignConfig()
     reference: Annotated[ReferenceSpec, Field(discriminator="kind")] = Field(
