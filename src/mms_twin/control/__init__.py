@@ -5,3 +5,27 @@
 (CHD, WESN, PPF, bias torque) is a module of its own; :func:`make_controller` looks controllers
 up by name.
 """
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+# Re-exported lazily, so importing the interface (``control.base``) does not build the
+# controllers (numba) first.
+_EXPORTS = {
+    "CONTROLLER_NAMES": "registry",
+    "make_controller": "registry",
+    "params_type": "registry",
+    "resolve_params": "registry",
+    "tick_cost": "bench",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = sorted(_EXPORTS)
