@@ -315,12 +315,6 @@ def test_invalid_input_exits_2_with_one_line_naming_file_and_field(case, tmp_pat
     assert not (tmp_path / "out" / "summary.json").exists()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=ValueError,
-    reason="BUG cli.py _cmd_run: Scenario.with_controller raises a bare ValueError for an "
-    "unknown --controller name; main() only catches ScenarioError, so it is a traceback, exit 1",
-)
 def test_an_unknown_controller_option_exits_2_naming_it(tmp_path):
     path = write_scenario(tmp_path, "tiny", duration=0.3, recording=False)
     code, _, stderr = cli("run", path, "--controller", "nope", "--out", tmp_path / "out")
@@ -443,12 +437,6 @@ def test_compare_refuses_an_unknown_controller_with_exit_2(tmp_path):
     assert not (tmp_path / "cmp" / "comparison.json").exists()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=IndexError,
-    reason="BUG cli.py _cmd_compare: `--controllers ,` leaves no names; run/compare.py compare() "
-    "then indexes controllers[0] (IndexError traceback, exit 1) instead of exit 2",
-)
 def test_compare_refuses_an_empty_controller_list_with_exit_2(tmp_path):
     path = write_scenario(tmp_path, "tiny", duration=0.3)
     code, _, stderr = cli("compare", path, "--controllers", ",", "--out", tmp_path / "cmp")
@@ -501,12 +489,6 @@ def test_bench_runs_briefly_and_prints_ratios():
     assert "closed loop" in stdout
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=ValueError,
-    reason="BUG cli.py _cmd_bench / run/bench.py _scenario: an unknown --controller reaches "
-    "Scenario.with_controller's bare ValueError (traceback, exit 1) instead of exit 2",
-)
 def test_bench_refuses_an_unknown_controller_with_exit_2():
     code, _, stderr = cli("bench", "--seconds", "0.05", "--controller", "nope")
     assert code == 2

@@ -21,6 +21,18 @@ def _fail(message: str, code: int = EXIT_INVALID) -> int:
     return code
 
 
+def _unknown_controllers(names: Sequence[str]) -> str:
+    """'' if every name is a registered controller, else the one-line reason."""
+    from mms_twin.control.registry import CONTROLLER_NAMES
+
+    if not names:
+        return f"expected one or more of {', '.join(CONTROLLER_NAMES)}, got none"
+    unknown = [n for n in names if n not in CONTROLLER_NAMES]
+    if unknown:
+        return f"must be among {', '.join(CONTROLLER_NAMES)}, got {', '.join(map(repr, unknown))}"
+    return ""
+
+
 def _command_line(argv: Sequence[str]) -> str:
     return "mms-twin " + " ".join(shlex.quote(a) for a in argv)
 
@@ -36,8 +48,15 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
     scenario = _load(args.scenario)
     if args.controller:
+        error = _unknown_controllers([args.controller])
+        if error:
+            return _fail(f"--controller: {error}")
         scenario = scenario.with_controller(args.controller)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        return _fail(f"--out: cannot create the output directory {out_dir} ({err.strerror})")
     outcome = run_scenario(
         scenario,
         out_dir=out_dir,
@@ -50,8 +69,10 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     s, m = outcome.summary, outcome.summary["metrics"]
     print(
         f"{scenario.name} [{scenario.controller}, {s['plant']}] {s['termination']}: "
-        f"{s['sim_time_s']:.2f} s simulated in {s['wall_time_s']:.2f} s"
+        f"{s['sim_time_s']:.3f} of {scenario.duration:g} s simulated in {s['wall_time_s']:.2f} s"
     )
+    if s["termination"] != "completed":
+        print(f"  {s['message']}; the files hold what was recorded until then", file=sys.stderr)
     print(
         f"  rms error {m['rms_error']:.3e} rad, max |e| {m['max_abs_error']:.3e} rad, "
         f"reversal peak {m['reversal_peak_error']:.3e} rad, "
@@ -60,8 +81,6 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     )
     for key, c in s["bound_checks"].items():
         print(f"  {key} {c['value']:.3e} <= {c['bound']:.3e}: {'ok' if c['ok'] else 'FAILED'}")
-    if s["message"]:
-        print(f"  {s['message']}", file=sys.stderr)
     files = [f for f in s["files"].values() if f]
     print(f"results in {out_dir}/: {', '.join(files)}")
     if s["files"]["recording"]:
@@ -97,10 +116,14 @@ def _cmd_compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from mms_twin.run.compare import compare
 
     scenario = _load(args.scenario)
-    names = [n.strip() for n in args.controllers.split(",") if n.strip()] if args.controllers else list(CONTROLLER_NAMES)
-    unknown = [n for n in names if n not in CONTROLLER_NAMES]
-    if unknown:
-        return _fail(f"--controllers: unknown {', '.join(unknown)}; expected some of {', '.join(CONTROLLER_NAMES)}")
+    names = (
+        [n.strip() for n in args.controllers.split(",") if n.strip()]
+        if args.controllers is not None
+        else list(CONTROLLER_NAMES)
+    )
+    error = _unknown_controllers(names)
+    if error:
+        return _fail(f"--controllers: {error}")
     out_dir = Path(args.out) if args.out else Path(os.environ.get("MMS_TWIN_RUNS", "runs")) / f"{scenario.name}-compare"
     print(f"comparing {', '.join(names)} on {scenario.name} ...")
     summaries = compare(
@@ -137,6 +160,12 @@ def _cmd_model(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from mms_twin.run.bench import bench
+
+    error = _unknown_controllers([args.controller])
+    if error:
+        return _fail(f"--controller: {error}")
+    if not args.seconds > 0:
+        return _fail(f"--seconds: must be > 0, got {args.seconds}")
 
     print(bench(seconds=args.seconds, controller=args.controller))
     return EXIT_OK

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from mms_twin.io.metrics import compute_metrics
-from mms_twin.io.results import versions, write_results
+from mms_twin.io.results import versions, write_json, write_results
 from mms_twin.run.build import build_controller, design_model, make_plant, seeds
 from mms_twin.run.faults import FaultSchedule
 from mms_twin.run.loop import LoopResult, Signals, Termination, run_loop
@@ -166,7 +166,10 @@ def run_scenario(
         "versions": versions(),
         "scenario": scenario.resolved(),
     }
-    write_results(out_dir, summary=summary, trace=trace if scenario.outputs.trace else None)
+    if scenario.outputs.trace:
+        write_results(out_dir, summary=summary, trace=trace)
+    else:
+        write_json(out_dir / "summary.json", summary)
 
     if result.termination is Termination.DIVERGED:
         code = EXIT_DIVERGED
