@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 
 from mms_twin import MOTOR_NAMES
 from mms_twin.plant.base import Plant, PlantDivergedError
 from mms_twin.plant.disturbance import DisturbanceSpec
-from mms_twin.plant.friction import FrictionSpec
+from mms_twin.plant.friction import Friction, FrictionSpec
 from mms_twin.plant.geometry import GearTrainSpec
+from mms_twin.plant.mjcf import LOAD_BODY, PINION_BODIES
 from mms_twin.plant.sensors import SensorSpec
 from mms_twin.plant.twin import TwinPlant
 
@@ -228,3 +230,88 @@ def test_halving_the_timestep_keeps_the_load_trajectory() -> None:
     _, load_b, deep_b = _reversing_run(GearTrainSpec(physics_timestep=0.25e-3), 1.0)
     assert np.max(np.abs(load_a - load_b)) < 0.01 * np.ptp(load_b)
     assert deep_b < deep_a
+
+
+def _mesh_torque_reference(p: TwinPlant) -> np.ndarray:
+    """Mesh torques the slow, obvious way: each contact's force from ``mj_contactForce`` (contact
+    frame) turned to world, taken on the load tooth, moment about the load axis (world z)."""
+    m, d = p.model, p.data
+    load_body = m.body(LOAD_BODY).id
+    pinion_of_body = {m.body(b).id: i for i, b in enumerate(PINION_BODIES)}
+    out = np.zeros(4)
+    f6 = np.zeros(6)
+    for i in range(d.ncon):
+        c = d.contact[i]
+        b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
+        pinion = pinion_of_body.get(b1, pinion_of_body.get(b2, -1))
+        if pinion < 0:
+            continue
+        mujoco.mj_contactForce(m, d, i, f6)
+        force = c.frame.reshape(3, 3).T @ f6[:3]  # on geom2, world frame
+        on_load = force if b2 == load_body else -force
+        out[pinion] += c.pos[0] * on_load[1] - c.pos[1] * on_load[0]
+    return out
+
+
+@pytest.mark.parametrize(
+    "cone, jacobian",
+    [("pyramidal", "dense"), ("elliptic", "dense"), ("pyramidal", "sparse")],
+)
+def test_mesh_torque_matches_contact_forces_with_tooth_friction(cone: str, jacobian: str) -> None:
+    """With tooth friction (condim 3) the mesh torques from the constraint Jacobian equal the
+    moments of the contact forces (mj_contactForce) on the load, for any cone and Jacobian."""
+    p = make(GearTrainSpec(tooth_friction=0.2))
+    opt = p.model.opt
+    opt.cone = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL,
+                "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}[cone]  # fmt: skip
+    opt.jacobian = {"dense": mujoco.mjtJacobian.mjJAC_DENSE,
+                    "sparse": mujoco.mjtJacobian.mjJAC_SPARSE}[jacobian]  # fmt: skip
+    p.reset(np.random.default_rng(0))
+    freqs = np.array([5.0, 7.0, 11.0, 13.0])
+    compared = 0
+    for k in range(150):
+        p.step(square(k * PERIOD, freqs, 1.5))
+        fast, ref = p.mesh_torque(), _mesh_torque_reference(p)
+        np.testing.assert_allclose(fast, ref, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(ref).max()))
+        compared += bool(np.any(ref != 0))
+        # Friction rows really are there (a frictionless-only check would pass trivially).
+        assert np.all(p.data.contact.dim[: p.data.ncon] == 3)
+    assert compared > 50
+
+
+def test_friction_is_the_friction_module_law_per_substep() -> None:
+    """One substep per period: the generalised forces the twin applied equal the disturbance
+    minus :class:`Friction`'s torque at the velocity before the step, LuGre bristles included."""
+    lugre_m = FrictionSpec(model="lugre", coulomb=0.02, static=0.03, stribeck_velocity=0.5,
+                           viscous=1e-3, sigma0=50.0, sigma1=0.05)  # fmt: skip
+    lugre_l = FrictionSpec(model="lugre", coulomb=0.8, static=1.2, stribeck_velocity=0.05,
+                           viscous=0.5, sigma0=2.0e3, sigma1=1.0)  # fmt: skip
+    g = GearTrainSpec()
+    dist = DisturbanceSpec(load_constant=0.1, motor_constant=-0.01)
+    p = make(control_period=g.physics_timestep, friction_motor=lugre_m, friction_load=lugre_l,
+             disturbance=dist)  # fmt: skip
+    ref_m = Friction(lugre_m, 4, inertia=g.motor_inertia)
+    ref_l = Friction(lugre_l, 1, inertia=g.load_inertia)
+    mdof = [p.model.joint(n).dofadr[0] for n in MOTOR_NAMES]
+    ldof = p.model.joint("load").dofadr[0]
+    for rep in range(2):  # the second pass checks that reset() relaxes the bristles
+        p.reset(np.random.default_rng(0))
+        ref_m.reset()
+        ref_l.reset()
+        for k in range(200):
+            before = p.state()
+            drive = square(k * g.physics_timestep, np.array([5.0, 7, 11, 13]), 1.0)
+            p.step(drive, extra_load_torque=0.2)
+            want_m = -0.01 - ref_m.torque(before.motor_velocities, g.physics_timestep)
+            load_velocity = np.array([before.load_velocity])
+            want_l = 0.1 + 0.2 - ref_l.torque(load_velocity, g.physics_timestep)[0]
+            np.testing.assert_array_equal(p.data.qfrc_applied[mdof], want_m)
+            assert p.data.qfrc_applied[ldof] == want_l
+        assert np.any(ref_l.bristle_deflection != 0)
+
+
+def test_friction_too_stiff_for_the_timestep_is_refused_when_built() -> None:
+    stiff = FrictionSpec(model="stribeck", coulomb=10.0, static=12.0, smoothing_velocity=1e-4)
+    with pytest.raises(ValueError, match=r"plant\.friction_load: friction timestep must be <= "
+                       r".* s for explicit stability .*, got 0\.0005"):  # fmt: skip
+        make(friction_load=stiff)

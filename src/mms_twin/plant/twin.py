@@ -10,12 +10,22 @@ generalised forces ``qfrc_applied``::
     qfrc_applied[load]    = T_dl(t) + extra_load_torque - T_fl(theta_dot_m)   (N·m, load side)
 
 Friction is explicit in MuJoCo's step (it is an applied force), so its explicit-stability limit
-is checked against the bare inertias (:func:`~mms_twin.plant.friction.explicit_timestep_limit`).
+is checked against the bare inertias when the plant is built
+(:func:`~mms_twin.plant.friction.explicit_timestep_limit`). It is evaluated with the compiled
+:func:`~mms_twin.plant.friction.friction_kernel` (the one the lumped plant uses), all five shafts
+in one call per substep that writes ``qfrc_applied`` in place.
 
 Sign conventions (see :mod:`mms_twin.plant.mjcf`): motor hinges have axis -z, so a positive motor
 torque drives the load positively; z_i = motor_angle_i / n - load_angle is zero mid-gap, and
-``mesh_torque`` is the torque each mesh puts on the load about +z (N·m, load side), from the
-contact forces.
+``mesh_torque`` is the torque each mesh puts on the load about its hinge (N·m, load side), from the
+contact forces: the load column of each contact row of the constraint Jacobian times that row's
+force, summed per pinion (MuJoCo: qfrc_constraint = J_efcᵀ·f_efc, so the four sum to the load's
+constraint torque exactly; any cone, any condim).
+
+Cost (ours: the twin's Python must stay small against ``mj_step``): MuJoCo arrays are held as
+views made once (``qpos``, ``qvel``, ``qfrc_applied``, ``ctrl``, warning counters); per substep
+there is one compiled friction call, ``mj_step`` and a look at the contact depths; the mesh
+torques are computed only when :meth:`TwinPlant.state` asks.
 
 After every period the state is checked (non-finite qpos/qvel, any new MuJoCo warning, tooth
 penetration beyond ``penetration_limit``); a failure raises
@@ -29,12 +39,13 @@ import math
 import mujoco
 import numpy as np
 import numpy.typing as npt
+from numba import njit
 
 from mms_twin import LOAD_NAME, MOTOR_NAMES
 from mms_twin.control.base import N_MOTORS, Measurement
 from mms_twin.plant.base import PlantDivergedError, PlantState
 from mms_twin.plant.disturbance import Disturbance, DisturbanceSpec
-from mms_twin.plant.friction import Friction, FrictionSpec
+from mms_twin.plant.friction import FrictionSpec, explicit_timestep_limit, friction_kernel, pack
 from mms_twin.plant.geometry import GearTrainSpec
 from mms_twin.plant.mjcf import LOAD_BODY, PINION_BODIES, build_model
 from mms_twin.plant.sensors import Encoders, SensorSpec
@@ -50,6 +61,94 @@ def whole_substeps(control_period: float, physics_timestep: float) -> int:
             f"got {control_period} s"
         )
     return n
+
+
+_CONTACT_ROWS = (
+    int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS),
+    int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL),
+    int(mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC),
+)
+
+
+@njit(cache=True)
+def _apply_friction(
+    params: npt.NDArray[np.float64],
+    qvel: npt.NDArray[np.float64],
+    qfrc: npt.NDArray[np.float64],
+    dofs: npt.NDArray[np.intp],
+    drive: npt.NDArray[np.float64],
+    bristle: npt.NDArray[np.float64],
+    dt: float,
+) -> None:
+    """qfrc[dofs[c]] = drive[c] - T_f,c(qvel[dofs[c]]) for each channel c (module docstring).
+
+    ``params`` (n_channels, 8) holds :func:`~mms_twin.plant.friction.pack` per channel,
+    ``bristle`` (n_channels,) the LuGre states (updated in place), ``dt`` s the step the torque
+    is held for. Channels: motor1..motor4 (motor side N·m, rad/s), then the load.
+    """
+    for c in range(dofs.shape[0]):
+        j = dofs[c]
+        torque, bristle[c] = friction_kernel(params[c], qvel[j], bristle[c], dt)
+        qfrc[j] = drive[c] - torque
+
+
+@njit(cache=True)
+def _mesh_torque_dense(
+    efc_j: npt.NDArray[np.float64],
+    efc_force: npt.NDArray[np.float64],
+    efc_type: npt.NDArray[np.int32],
+    efc_id: npt.NDArray[np.int32],
+    geom1: npt.NDArray[np.int32],
+    geom2: npt.NDArray[np.int32],
+    geom_pinion: npt.NDArray[np.intp],
+    nv: int,
+    load_dof: int,
+    out: npt.NDArray[np.float64],
+) -> None:
+    """out[i] = sum over contact rows r of pinion i of J[r, load_dof]·f[r], N·m (dense J_efc)."""
+    out[:] = 0.0
+    for r in range(efc_force.shape[0]):
+        t = efc_type[r]
+        if t != _CONTACT_ROWS[0] and t != _CONTACT_ROWS[1] and t != _CONTACT_ROWS[2]:
+            continue
+        c = efc_id[r]
+        p = geom_pinion[geom1[c]]
+        if p < 0:
+            p = geom_pinion[geom2[c]]
+        if p >= 0:
+            out[p] += efc_j[r * nv + load_dof] * efc_force[r]
+
+
+@njit(cache=True)
+def _mesh_torque_sparse(
+    efc_j: npt.NDArray[np.float64],
+    rownnz: npt.NDArray[np.int32],
+    rowadr: npt.NDArray[np.int32],
+    colind: npt.NDArray[np.int32],
+    efc_force: npt.NDArray[np.float64],
+    efc_type: npt.NDArray[np.int32],
+    efc_id: npt.NDArray[np.int32],
+    geom1: npt.NDArray[np.int32],
+    geom2: npt.NDArray[np.int32],
+    geom_pinion: npt.NDArray[np.intp],
+    load_dof: int,
+    out: npt.NDArray[np.float64],
+) -> None:
+    """:func:`_mesh_torque_dense` for MuJoCo's row-compressed sparse J_efc."""
+    out[:] = 0.0
+    for r in range(efc_force.shape[0]):
+        t = efc_type[r]
+        if t != _CONTACT_ROWS[0] and t != _CONTACT_ROWS[1] and t != _CONTACT_ROWS[2]:
+            continue
+        c = efc_id[r]
+        p = geom_pinion[geom1[c]]
+        if p < 0:
+            p = geom_pinion[geom2[c]]
+        if p < 0:
+            continue
+        for k in range(rowadr[r], rowadr[r] + rownnz[r]):
+            if colind[k] == load_dof:
+                out[p] += efc_j[k] * efc_force[r]
 
 
 class TwinPlant:
@@ -102,30 +201,65 @@ class TwinPlant:
 
         self._model = build_model(geometry)
         self._data = mujoco.MjData(self._model)
-        m = self._model
+        m, d = self._model, self._data
         # Ids resolved once, by name.
         self._load_qpos = int(m.jnt_qposadr[m.joint(LOAD_NAME).id])
         self._load_dof = int(m.jnt_dofadr[m.joint(LOAD_NAME).id])
-        self._motor_qpos = np.array([m.jnt_qposadr[m.joint(n).id] for n in MOTOR_NAMES])
-        self._motor_dof = np.array([m.jnt_dofadr[m.joint(n).id] for n in MOTOR_NAMES])
-        self._actuators = np.array([m.actuator(n).id for n in MOTOR_NAMES])
-        # geom -> pinion index (0..3), -1 for load/visual geoms; geom -> is a load tooth.
+        motor_joints = [m.joint(n).id for n in MOTOR_NAMES]
+        self._motor_qpos = np.array([m.jnt_qposadr[j] for j in motor_joints], dtype=np.intp)
+        self._motor_dof = np.array([m.jnt_dofadr[j] for j in motor_joints], dtype=np.intp)
+        self._actuators = np.array([m.actuator(n).id for n in MOTOR_NAMES], dtype=np.intp)
+        # geom -> pinion index (0..3), -1 for load/visual geoms.
         body_to_pinion = {m.body(b).id: i for i, b in enumerate(PINION_BODIES)}
-        self._geom_pinion = np.array([body_to_pinion.get(int(b), -1) for b in m.geom_bodyid])
-        self._geom_is_load = m.geom_bodyid == m.body(LOAD_BODY).id
-        self._frictionless = bool(np.all(m.geom_condim[self._geom_pinion >= 0] == 1))
+        self._geom_pinion = np.array(
+            [body_to_pinion.get(int(b), -1) for b in m.geom_bodyid], dtype=np.intp
+        )
+        # Views into MjData, made once (MjData never reallocates its arrays).
+        self._qpos, self._qvel = d.qpos, d.qvel
+        self._qfrc, self._ctrl = d.qfrc_applied, d.ctrl
+        self._warning_count = d.warning.number
 
-        self._friction_motor = Friction(friction_motor, N_MOTORS, inertia=geometry.motor_inertia)
-        self._friction_load = Friction(friction_load, 1, inertia=geometry.load_inertia)
-        self._friction_on = (friction_motor.model != "none", friction_load.model != "none")
+        # Friction: channels motor1..motor4 (motor side), load; checked for explicit stability
+        # on the bare inertias now rather than at the first step.
+        for side, spec, inertia in (
+            ("friction_motor", friction_motor, geometry.motor_inertia),
+            ("friction_load", friction_load, geometry.load_inertia),
+        ):
+            limit = explicit_timestep_limit(spec, inertia)
+            if self.physics_timestep > limit:
+                raise ValueError(
+                    f"plant.{side}: friction timestep must be <= {limit:.3g} s for explicit "
+                    f"stability (dt·(Ts/v_eps + b)/J < 1), got {self.physics_timestep}"
+                )
+        self._friction_params = np.stack([pack(friction_motor)] * N_MOTORS + [pack(friction_load)])
+        self._friction_dofs = np.append(self._motor_dof, self._load_dof).astype(np.intp)
+        self._friction_on = friction_motor.model != "none" or friction_load.model != "none"
+        self._bristle = np.zeros(N_MOTORS + 1)
+        self._drive = np.zeros(N_MOTORS + 1)  # held generalised forces, same channel order
         self._disturbance = Disturbance(disturbance)
         self._encoders = Encoders(sensors, control_period)
 
         self._period_index = 0
         self._applied = np.zeros(N_MOTORS)
         self._penetration = 0.0
-        self._warnings0 = np.zeros(len(self._data.warning), dtype=np.int64)
+        self._warnings0: list[int] = self._warning_count.tolist()
         self._reset_done = False
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Call the compiled kernels once on the live arrays (exact runtime types), so loading
+        them (~0.1 s from numba's cache) is paid here, at build time, not inside the first
+        control period of a timed run. Leaves the state dirty; :meth:`reset` cleans it."""
+        _apply_friction(
+            self._friction_params, self._qvel, self._qfrc, self._friction_dofs, self._drive,
+            self._bristle, self.physics_timestep,
+        )  # fmt: skip
+        # MuJoCo's contact fields are strided views (numba layout "A") with two or more contacts,
+        # contiguous ("C") with none or one: warm both (no rows, so no geom is read).
+        self._mesh_kernel(np.zeros(N_MOTORS))
+        strided = np.zeros(4, dtype=np.int32)[::2]
+        self._mesh_kernel(np.zeros(N_MOTORS), geoms=(strided, strided))
+        self._bristle[:] = 0.0
 
     # ------------------------------------------------------------------ read-only views
     @property
@@ -145,11 +279,11 @@ class TwinPlant:
 
     def motor_angles(self) -> npt.NDArray[np.float64]:
         """True motor-shaft angles, rad, motor side, shape (4,) (a copy)."""
-        return self._data.qpos[self._motor_qpos].copy()
+        return self._qpos[self._motor_qpos]  # fancy indexing: already a copy
 
     def load_angle(self) -> float:
         """True load angle, rad."""
-        return float(self._data.qpos[self._load_qpos])
+        return float(self._qpos[self._load_qpos])
 
     def qpos_named(self) -> dict[str, float]:
         """Joint angles by joint name (``load``, ``motor1..motor4``), rad."""
@@ -167,9 +301,8 @@ class TwinPlant:
         self._period_index = 0
         self._applied[:] = 0.0
         self._penetration = 0.0
-        self._warnings0 = d.warning.number.copy()
-        self._friction_motor.reset()
-        self._friction_load.reset()
+        self._warnings0 = self._warning_count.tolist()
+        self._bristle[:] = 0.0
         self._disturbance.reset(rng)
         self._reset_done = True
         return self._encoders.reset(
@@ -187,30 +320,30 @@ class TwinPlant:
         tau = self._applied
         np.minimum(motor_torque, lim, out=tau)
         np.maximum(tau, -lim, out=tau)
-        if not math.isfinite(float(tau.sum())):
+        if not math.isfinite(sum(tau.tolist())):
             bad = MOTOR_NAMES[int(np.argmax(~np.isfinite(tau)))]
             t = self.time
             raise PlantDivergedError(
                 f"non-finite torque command for {bad} at t = {t:.6g} s", time=t, where=f"{bad} command"
             )
-        d.ctrl[self._actuators] = tau
+        self._ctrl[self._actuators] = tau
         load_dist, motor_dist = self._disturbance.torques(self.time)
-        load_drive = load_dist + float(extra_load_torque)
-        dt = self.physics_timestep
-        mdof, ldof = self._motor_dof, self._load_dof
-        fric_m, fric_l = self._friction_on
-        qfrc, qvel = d.qfrc_applied, d.qvel
-        qfrc[mdof] = motor_dist
-        qfrc[ldof] = load_drive
+        drive = self._drive
+        drive[:N_MOTORS] = motor_dist
+        drive[N_MOTORS] = load_dist + float(extra_load_torque)
+        qfrc, qvel = self._qfrc, self._qvel
+        dofs = self._friction_dofs
+        if not self._friction_on:
+            qfrc[dofs] = drive
+        params, bristle, dt = self._friction_params, self._bristle, self.physics_timestep
         deepest = 0.0
         for _ in range(self.n_substeps):
-            if fric_m:
-                qfrc[mdof] = motor_dist - self._friction_motor.torque(qvel[mdof], dt)
-            if fric_l:
-                qfrc[ldof] = load_drive - self._friction_load.torque(qvel[ldof : ldof + 1], dt)[0]
+            if self._friction_on:
+                _apply_friction(params, qvel, qfrc, dofs, drive, bristle, dt)
             mujoco.mj_step(m, d)
             if d.ncon:
-                depth = -float(d.contact.dist.min())
+                # A handful of contacts: a list's min beats ndarray.min's overhead.
+                depth = -min(d.contact.dist.tolist())
                 if depth > deepest:
                     deepest = depth
         self._period_index += 1
@@ -222,15 +355,14 @@ class TwinPlant:
 
     def state(self) -> PlantState:
         """Ground truth now (see :class:`~mms_twin.plant.base.PlantState`)."""
-        d = self._data
         motor_angles = self.motor_angles()
         load_angle = self.load_angle()
         return PlantState(
             time=self.time,
             load_angle=load_angle,
-            load_velocity=float(d.qvel[self._load_dof]),
+            load_velocity=float(self._qvel[self._load_dof]),
             motor_angles=motor_angles,
-            motor_velocities=d.qvel[self._motor_dof].copy(),
+            motor_velocities=self._qvel[self._motor_dof],  # fancy indexing: a copy
             motor_torque=self._applied.copy(),
             backlash=motor_angles / self.gear_ratio - load_angle,
             mesh_torque=self.mesh_torque(),
@@ -239,52 +371,50 @@ class TwinPlant:
 
     # ------------------------------------------------------------------ contact forces
     def mesh_torque(self) -> npt.NDArray[np.float64]:
-        """Torque each pinion's mesh applies to the load about +z, N·m, load side, shape (4,).
+        """Torque each pinion's mesh puts on the load about its hinge, N·m, load side, shape (4,).
 
-        Sum over contacts of (p × F)_z, F the contact force on the load tooth, p its point
-        (the load axis is the world z axis through the origin).
+        T_i = Σ_r J_efc[r, load]·f_efc[r] over the contact rows r of pinion i (the load column of
+        the constraint Jacobian is the moment arm of each contact row about the load hinge; ours,
+        from MuJoCo's qfrc_constraint = J_efcᵀ·f_efc). Forces of the last MuJoCo step; a new
+        array.
         """
-        m, d = self._model, self._data
         out = np.zeros(N_MOTORS)
-        ncon = d.ncon
-        if ncon == 0:
-            return out
-        con = d.contact
-        g1, g2 = con.geom1, con.geom2
-        pinion = np.where(self._geom_pinion[g1] >= 0, self._geom_pinion[g1], self._geom_pinion[g2])
-        # The contact normal points from geom1 to geom2; the force on geom2 is +f·n.
-        sign = np.where(self._geom_is_load[g2], 1.0, -1.0)
-        frame = con.frame.reshape(ncon, 3, 3)
-        if self._frictionless:
-            efc = con.efc_address
-            f_local = np.zeros((ncon, 3))
-            f_local[:, 0] = np.where(efc >= 0, d.efc_force[np.maximum(efc, 0)], 0.0)
-        else:
-            f6 = np.zeros(6)
-            f_local = np.zeros((ncon, 3))
-            for i in range(ncon):
-                mujoco.mj_contactForce(m, d, i, f6)
-                f_local[i] = f6[:3]
-        force = sign[:, None] * np.einsum("nij,ni->nj", frame, f_local)
-        pos = con.pos
-        torque = pos[:, 0] * force[:, 1] - pos[:, 1] * force[:, 0]
-        valid = pinion >= 0
-        np.add.at(out, pinion[valid], torque[valid])
+        if self._data.nefc:
+            self._mesh_kernel(out)
         return out
+
+    def _mesh_kernel(
+        self,
+        out: npt.NDArray[np.float64],
+        geoms: tuple[npt.NDArray[np.int32], npt.NDArray[np.int32]] | None = None,
+    ) -> None:
+        d = self._data
+        geom1, geom2 = (d.contact.geom1, d.contact.geom2) if geoms is None else geoms
+        if mujoco.mj_isSparse(self._model):  # asked each time: opt.jacobian is a runtime option
+            _mesh_torque_sparse(
+                d.efc_J, d.efc_J_rownnz, d.efc_J_rowadr, d.efc_J_colind, d.efc_force, d.efc_type,
+                d.efc_id, geom1, geom2, self._geom_pinion, self._load_dof, out,
+            )  # fmt: skip
+        else:
+            _mesh_torque_dense(
+                d.efc_J, d.efc_force, d.efc_type, d.efc_id, geom1, geom2,
+                self._geom_pinion, self._model.nv, self._load_dof, out,
+            )  # fmt: skip
 
     # ------------------------------------------------------------------ divergence guard
     def _check(self, deepest: float) -> None:
-        d = self._data
         t = self.time
-        warnings = d.warning.number
-        new = np.nonzero(warnings > self._warnings0)[0]
-        if new.size:
-            names = ", ".join(mujoco.mjtWarning(int(i)).name for i in new)
-            raise PlantDivergedError(
-                f"MuJoCo warning(s) {names} at t = {t:.6g} s", time=t, where="mujoco"
-            )
-        # A sum is finite only if every term is (NaN and inf propagate): one pass, no temporaries.
-        if not math.isfinite(float(d.qpos.sum()) + float(d.qvel.sum())):
+        warnings = self._warning_count.tolist()
+        if warnings != self._warnings0:
+            pairs = zip(warnings, self._warnings0, strict=True)
+            new = [i for i, (n, n0) in enumerate(pairs) if n > n0]
+            if new:
+                names = ", ".join(mujoco.mjtWarning(i).name for i in new)
+                raise PlantDivergedError(
+                    f"MuJoCo warning(s) {names} at t = {t:.6g} s", time=t, where="mujoco"
+                )
+        # A sum is finite only if every term is (NaN and inf propagate); five floats each.
+        if not math.isfinite(sum(self._qpos.tolist()) + sum(self._qvel.tolist())):
             raise PlantDivergedError(f"non-finite joint state at t = {t:.6g} s", time=t, where="qpos")
         if deepest > self.penetration_limit:
             where = self._deepest_mesh()
