@@ -37,3 +37,15 @@ def test_ci_scenario_stays_inside_its_envelope(path, tmp_path):
     for key, check in s["bound_checks"].items():
         assert check["ok"], f"{path.name}: {key} = {check['value']:.3e} exceeds {check['bound']:.3e}"
     assert outcome.exit_code == 0
+
+
+@pytest.mark.slow
+def test_the_envelope_check_catches_a_controller_that_ignores_the_backlash(tmp_path):
+    """The CI envelope is not so loose that anything passes: the plain PID baseline, which knows
+    neither the backlash nor the load torque, leaves it when 8 N·m hits the load."""
+    path = next(p for p in CI_SCENARIOS if p.stem == "load_disturbance")
+    scenario = load_scenario(path).with_controller("pid")
+    outcome = run_scenario(scenario, out_dir=tmp_path, check=True, quiet=True)
+    assert outcome.summary["termination"] == "completed"
+    assert not outcome.summary["envelope_ok"]
+    assert outcome.exit_code == 1

@@ -50,7 +50,9 @@ def test_a_reference_angle_step_gives_no_derivative_kick():
     c.step(m, Reference(0.0, 0.0))
     out = c.step(m, Reference(0.01, 0.0))
     assert out.signals["error_rate"] == 0.0
-    assert out.signals["command"] == pytest.approx(1500.0 * 0.01 + 15000.0 * 0.0 * T, rel=1e-9)
+    # the step enters only through Kp (the integral has seen one tick of it, the derivative none)
+    kp = PIDParams().kp
+    assert out.signals["command"] == pytest.approx(kp * 0.01, rel=1e-9)
 
 
 def test_reset_restarts_identically():

@@ -53,12 +53,12 @@ class PIDParams:
 
     __pydantic_config__ = ConfigDict(extra="forbid")
 
-    kp: float = 1500.0
-    ki: float = 15000.0
-    kd: float = 60.0
+    kp: float = 4000.0
+    ki: float = 80000.0
+    kd: float = 160.0
     derivative_filter_time: float = 2.0e-3
     tracking_time: float = 0.02
-    acceleration_feedforward: float = 0.0
+    acceleration_feedforward: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("kp", "ki", "kd", "derivative_filter_time"):

@@ -7,6 +7,7 @@ between versions. Nothing here is asserted in tests.
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -14,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from mms_twin.run.build import build_controller, make_plant, seeds
-from mms_twin.run.loop import run_loop
+from mms_twin.run.loop import Signals, run_loop
 from mms_twin.run.runner import sample_signals
 from mms_twin.run.scenario import Scenario, load_scenario
 
@@ -27,28 +28,42 @@ def _scenario(seconds: float, controller: str, kind: str = "twin") -> Scenario:
     return base.model_copy(update={"duration": seconds, "plant": plant}).with_controller(controller)
 
 
+REPEATS = 3
+"""Each figure is the best of this many runs: the least disturbed by other load."""
+
+
 def _open_loop_period(scenario: Scenario) -> float:
     """Seconds of wall time per control period of the plant alone (reversing torque)."""
     plant = make_plant(scenario)
-    plant.reset(np.random.default_rng(0))
     n = scenario.n_ticks
     t = np.arange(n) * scenario.control_period
-    torque = 0.3 * scenario.plant.torque_limit * np.sign(np.sin(2 * np.pi * 2.0 * t))
-    start = time.perf_counter()
-    for k in range(n):
-        plant.step(np.full(4, torque[k]))
-    return (time.perf_counter() - start) / n
+    torques = [np.full(4, v) for v in 0.3 * scenario.plant.torque_limit * np.sign(np.sin(2 * np.pi * 2.0 * t))]
+    best = np.inf
+    for _ in range(REPEATS):
+        plant.reset(np.random.default_rng(0))
+        plant.step(torques[0])  # compiled kernels load on first use: keep that out of the figure
+        start = time.perf_counter()
+        for torque in torques:
+            plant.step(torque)
+        best = min(best, (time.perf_counter() - start) / n)
+    return best
 
 
-def _closed_loop_period(scenario: Scenario) -> float:
+def _closed_loop_period(scenario: Scenario):
+    """Best wall time per tick of the whole closed loop (sensors, controller, trace), and the
+    trace of that run."""
     plant_rng, ctrl_rng = seeds(scenario)
     plant = make_plant(scenario)
     controller = build_controller(scenario, rng=ctrl_rng)
     signals = sample_signals(scenario)
-    start = time.perf_counter()
-    result = run_loop(plant, controller, signals, rng=plant_rng)
-    elapsed = time.perf_counter() - start
-    return elapsed / max(result.ticks, 1), result
+    warm = Signals(*(getattr(signals, f.name)[:5] for f in dataclasses.fields(Signals)))
+    run_loop(plant, controller, warm, rng=np.random.default_rng(0))
+    best, result = np.inf, None
+    for _ in range(REPEATS):
+        start = time.perf_counter()
+        result = run_loop(plant, controller, signals, rng=seeds(scenario)[0])
+        best = min(best, (time.perf_counter() - start) / max(result.ticks, 1))
+    return best, result
 
 
 def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
@@ -62,11 +77,12 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     geometry = scenario.plant.geometry
     substeps = int(round(period / geometry.physics_timestep))
 
-    bare = bare_physics_rate(geometry, seconds=seconds)
+    bare = max((bare_physics_rate(geometry, seconds=seconds) for _ in range(REPEATS)),
+               key=lambda r: r["steps_per_second"])
     bare_period = substeps / bare["steps_per_second"]
     twin_period = _open_loop_period(scenario)
     closed_period, result = _closed_loop_period(scenario)
-    ctrl_tick = tick_cost(controller, n_ticks=2000)
+    ctrl_tick = tick_cost(controller, n_ticks=2000, repeats=REPEATS)
 
     trace = result.trace
     with tempfile.TemporaryDirectory() as tmp:
@@ -93,11 +109,12 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     width = max(len(r[0]) for r in rows)
     lines = [
         f"mms-twin bench: {seconds:g} s simulated per figure, control period {period * 1e3:g} ms, "
-        f"physics timestep {geometry.physics_timestep * 1e3:g} ms ({substeps} substeps)",
+        f"physics timestep {geometry.physics_timestep * 1e3:g} ms ({substeps} substeps); "
+        f"best of {REPEATS} runs each",
     ]
     lines += [f"  {a:<{width}}  {b:>18}  {c}" for a, b, c in rows]
     lines += [
-        "ratios:",
+        "ratios (the figures to compare between versions; absolute times vary with machine load):",
         f"  closed loop / bare physics per control period: {closed_period / bare_period:.2f}",
         f"  closed loop / twin plant alone:                {closed_period / twin_period:.2f}",
         f"  {controller} tick / twin physics period:        {ctrl_tick / twin_period:.3f}",
