@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from mms_twin.run.runner import run_scenario
-from mms_twin.run.scenario import load_scenario
+from mms_twin.run.scenario import load_scenario, parse_scenario
 
 SCENARIOS = sorted((Path(__file__).parents[1] / "scenarios").glob("*.toml"))
 CI_SCENARIOS = [p for p in SCENARIOS if load_scenario(p).check.ci]
@@ -40,12 +40,13 @@ def test_ci_scenario_stays_inside_its_envelope(path, tmp_path):
 
 
 @pytest.mark.slow
-def test_the_envelope_check_catches_a_controller_that_ignores_the_backlash(tmp_path):
-    """The CI envelope is not so loose that anything passes: the plain PID baseline, which knows
-    neither the backlash nor the load torque, leaves it when 8 N·m hits the load."""
+def test_the_envelope_check_catches_a_controller_without_its_disturbance_learning(tmp_path):
+    """The CI envelope is not so loose that anything passes: ``proposed`` with its load WESN
+    switched off has nothing that learns the 8 N·m load step, and must be caught."""
     path = next(p for p in CI_SCENARIOS if p.stem == "load_disturbance")
-    scenario = load_scenario(path).with_controller("pid")
-    outcome = run_scenario(scenario, out_dir=tmp_path, check=True, quiet=True)
+    data = load_scenario(path).resolved()
+    data["controllers"]["proposed"]["wesn_load"]["enabled"] = False
+    outcome = run_scenario(parse_scenario(data), out_dir=tmp_path, check=True, quiet=True)
     assert outcome.summary["termination"] == "completed"
     assert not outcome.summary["envelope_ok"]
     assert outcome.exit_code == 1
