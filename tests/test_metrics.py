@@ -121,3 +121,24 @@ def test_empty_trace_gives_zeros():
 def test_bad_control_period_rejected():
     with pytest.raises(ValueError, match="metrics.control_period must be > 0, got 0"):
         compute_metrics(make_trace(3), backlash_half_width=ALPHA, steady_start=0.0, control_period=0)
+
+
+def test_mesh_open_fraction_and_flank_changes_follow_the_mesh_torque():
+    n = 1000
+    t = np.arange(n) * 1e-3
+    base = {"time": t, "error": np.zeros(n), "envelope": np.ones(n), "reference_velocity": np.ones(n)}
+    for i in range(1, 5):
+        base[f"motor{i}_torque"] = np.zeros(n)
+        base[f"motor{i}_bias"] = np.zeros(n)
+        base[f"backlash{i}"] = np.full(n, 0.01)
+        base[f"mesh{i}_torque"] = np.ones(n)
+    # motor 2: crosses the gap three times (+ → open → − → open → + → − directly)
+    mesh2 = np.ones(n)
+    mesh2[100:150] = 0.0
+    mesh2[150:400] = -2.0
+    mesh2[400:420] = 0.0
+    mesh2[700:] = -1.0
+    base["mesh2_torque"] = mesh2
+    m = compute_metrics(base, backlash_half_width=1e-3, steady_start=0.0, control_period=1e-3)
+    assert m["mesh_open_fraction"] == pytest.approx(70 / n)
+    assert m["flank_changes"] == pytest.approx(3 / 4)

@@ -63,6 +63,25 @@ def _motor_stack(trace: Mapping[str, _Array], pattern: str) -> _Array:
     return np.stack([np.asarray(trace[name], dtype=np.float64) for name in motor_columns(pattern)])
 
 
+MESH_OPEN_TORQUE = 1.0e-6
+"""N·m, load side: a mesh transmitting less than this is open (no tooth in contact)."""
+
+
+def _mesh_contact(trace: Mapping[str, npt.ArrayLike], n: int) -> tuple[float, float]:
+    """(share of ticks with any mesh open, mean sign changes of the mesh torque per motor)."""
+    names = [f"mesh{i}_torque" for i in range(1, 5)]
+    if n == 0 or not all(name in trace for name in names):
+        return 0.0, 0.0
+    mesh = np.stack([np.asarray(trace[name], dtype=np.float64) for name in names])
+    mesh = np.where(np.isfinite(mesh), mesh, 0.0)
+    open_ = np.abs(mesh) <= MESH_OPEN_TORQUE
+    changes = []
+    for torque, is_open in zip(mesh, open_):
+        flank = np.sign(torque[~is_open])
+        changes.append(np.count_nonzero(flank[1:] != flank[:-1]))
+    return float(np.count_nonzero(open_.any(axis=0)) / n), float(np.mean(changes))
+
+
 def compute_metrics(
     trace: Mapping[str, npt.ArrayLike],
     *,
@@ -100,7 +119,13 @@ def compute_metrics(
         both from the bias torque ω_i **motor side**;
         ``control_energy`` = ∫Σ_i u_i²dt (N²·m²·s) from the applied torque **motor side**
         (multiply by n² for the load-referred u_i of METHOD.md §1);
-        ``band_time_fraction``: share of ticks with any |z_i| < alpha (in [0, 1]);
+        ``band_time_fraction``: share of ticks with any |z_i| < alpha (in [0, 1]); sensitive to
+        alpha itself (a loaded mesh sits at |z| = alpha + T/k, a hair outside), so also:
+        ``mesh_open_fraction``: share of ticks with any mesh transmitting no torque
+        (|mesh_i_torque| <= ``MESH_OPEN_TORQUE``), the ground truth of "inside the gap";
+        ``flank_changes``: mean number of times per motor the transmitted torque changes sign,
+        i.e. the pinion crosses the gap to the other flank (the paper's "vibration in the
+        backlash band"; 2 per reversal of the drive is the least a train without bias needs);
         ``max_penetration`` (m, 0 without the column); ``duration`` (s, n·T);
         ``nonfinite_ticks``: ticks with a non-finite error (left out of every metric).
         A metric without data (no reversal, empty steady window, empty trace) is 0.0.
@@ -154,6 +179,7 @@ def compute_metrics(
         return float(np.sum(x[np.isfinite(x)]) * dt)
 
     in_band = np.any(np.abs(backlash) < backlash_half_width, axis=0)
+    open_fraction, flank_changes = _mesh_contact(trace, time.size)
     n = time.size
     penetration = np.asarray(trace["penetration"], dtype=np.float64) if "penetration" in trace else np.zeros(0)
     penetration = penetration[np.isfinite(penetration)]
@@ -172,6 +198,8 @@ def compute_metrics(
         "bias_energy_sq": integral((bias * bias).sum(axis=0)),
         "control_energy": integral((torque * torque).sum(axis=0)),
         "band_time_fraction": float(np.count_nonzero(in_band) / n) if n else 0.0,
+        "mesh_open_fraction": open_fraction,
+        "flank_changes": flank_changes,
         "max_penetration": float(penetration.max()) if penetration.size else 0.0,
         "duration": n * dt,
         "nonfinite_ticks": float(n - n_ok),

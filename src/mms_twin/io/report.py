@@ -37,11 +37,13 @@ TABLE_COLUMNS: tuple[tuple[str, str, float, str], ...] = (
     ("max_abs_error", "max abs e (mrad)", 1e3, "{:.4g}"),
     ("iae", "IAE (mrad·s)", 1e3, "{:.4g}"),
     ("steady_rms_error", "steady RMS e (mrad)", 1e3, "{:.4g}"),
+    ("steady_max_abs_error", "steady max abs e (mrad)", 1e3, "{:.4g}"),
     ("envelope_violation_fraction", "envelope violated (% of ticks)", 100.0, "{:.2f}"),
     ("reversal_peak_error", "reversal peak abs e (mrad)", 1e3, "{:.4g}"),
     ("bias_energy", "bias energy ∫Σ|ω|dt (N·m·s)", 1.0, "{:.4g}"),
     ("control_energy", "control energy ∫Σu²dt (N²·m²·s)", 1.0, "{:.4g}"),
-    ("band_time_fraction", "in backlash band (% of time)", 100.0, "{:.2f}"),
+    ("mesh_open_fraction", "a mesh open (% of time)", 100.0, "{:.1f}"),
+    ("flank_changes", "flank changes per motor", 1.0, "{:.0f}"),
 )
 """Columns of ``comparison.md``; torques and energies are motor side."""
 
