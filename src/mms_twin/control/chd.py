@@ -41,10 +41,10 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
-import numpy.typing as npt
 from numba import njit
 from pydantic import ConfigDict
+
+from mms_twin.control.filter_bank import FilterBank
 
 _GAIN_CAP = 1.0e12  # cap on the secant gains at zero error, keeps the update finite
 
@@ -159,11 +159,12 @@ def chd_advance(
     return x1, x2
 
 
-class ContinuousHybridDifferentiator:
+class ContinuousHybridDifferentiator(FilterBank):
     """Bank of ``n_channels`` independent CHDs sharing one set of gains.
 
     The first update after construction or :meth:`reset` starts each channel at rest on its
-    input (x1 = v, x2 = 0) and returns that; later updates advance one control period.
+    input (x1 = v, x2 = 0) and returns that; later updates advance one control period with
+    :func:`chd_advance` (``value`` is x1, ``derivative`` is x2).
 
     Parameters
     ----------
@@ -178,13 +179,8 @@ class ContinuousHybridDifferentiator:
     kind = "chd"
 
     def __init__(self, params: CHDParams, *, period: float, n_channels: int = 1) -> None:
-        if not period > 0:
-            raise ValueError(f"chd period must be > 0, got {period}")
-        if not n_channels >= 1:
-            raise ValueError(f"chd n_channels must be >= 1, got {n_channels}")
+        super().__init__(period=period, n_channels=n_channels)
         self.params = params
-        self.period = float(period)
-        self.n_channels = int(n_channels)
         # Plain tuple of floats for the scalar hot path (no attribute look-ups per call).
         self._gains = (
             self.period,
@@ -197,69 +193,9 @@ class ContinuousHybridDifferentiator:
             params.p,
             params.q,
         )
-        # State as plain lists of floats: the scalar hot path avoids numpy element access.
-        self._x1 = [0.0] * self.n_channels
-        self._x2 = [0.0] * self.n_channels
-        self._v_prev = [0.0] * self.n_channels
-        self._started = [False] * self.n_channels
 
-    def reset(self) -> None:
-        """Forget the state: the next update restarts every channel at rest on its input."""
-        self._x1 = [0.0] * self.n_channels
-        self._x2 = [0.0] * self.n_channels
-        self._v_prev = [0.0] * self.n_channels
-        self._started = [False] * self.n_channels
-
-    @property
-    def value(self) -> npt.NDArray[np.float64]:
-        """x1 of every channel, shape (n_channels,)."""
-        return np.array(self._x1)
-
-    @property
-    def derivative(self) -> npt.NDArray[np.float64]:
-        """x2 of every channel, shape (n_channels,), input unit per second."""
-        return np.array(self._x2)
-
-    def update(
-        self, values: npt.ArrayLike
-    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-        """Feed the current input of every channel; return (x1, x2), each shape (n_channels,).
-
-        Parameters
-        ----------
-        values : array_like, shape (n_channels,)
-            Current input of every channel, in the input's unit.
-        """
-        v = np.asarray(values, dtype=np.float64).reshape(self.n_channels).tolist()
-        for i in range(self.n_channels):
-            self.update_channel(i, v[i])
-        return self.value, self.derivative
-
-    def update_channel(self, channel: int, value: float) -> tuple[float, float]:
-        """Feed one channel's current input (float); return its (x1, x2) as floats.
-
-        The scalar path the DSC chain uses: its three filters depend on each other within a
-        tick, so they are advanced one after the other.
-
-        Parameters
-        ----------
-        channel : int
-            Channel index, 0 <= channel < n_channels.
-        value : float
-            Its current input.
-        """
-        if not self._started[channel]:
-            self._started[channel] = True
-            self._x1[channel] = value
-            self._x2[channel] = 0.0
-            self._v_prev[channel] = value
-        x1, x2 = chd_advance(
-            self._x1[channel], self._x2[channel], self._v_prev[channel], value, *self._gains
-        )
-        self._x1[channel] = x1
-        self._x2[channel] = x2
-        self._v_prev[channel] = value
-        return x1, x2
+    def _advance(self, x: float, dx: float, v_prev: float, v: float) -> tuple[float, float]:
+        return chd_advance(x, dx, v_prev, v, *self._gains)
 
 
 __all__ = ["CHDParams", "ContinuousHybridDifferentiator", "chd_advance"]

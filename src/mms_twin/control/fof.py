@@ -31,9 +31,9 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import numpy as np
-import numpy.typing as npt
 from pydantic import ConfigDict
+
+from mms_twin.control.filter_bank import FilterBank
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -56,11 +56,11 @@ class FOFParams:
             raise ValueError(f"fof.tau must be > 0, got {self.tau}")
 
 
-class FirstOrderFilter:
+class FirstOrderFilter(FilterBank):
     """Bank of ``n_channels`` first-order filters sharing one time constant.
 
     The first update after construction or :meth:`reset` starts each channel on its input
-    (x = v, derivative 0).
+    (x = v, derivative 0); ``derivative`` is the DSC estimate (v − x)/τ.
 
     Parameters
     ----------
@@ -75,77 +75,17 @@ class FirstOrderFilter:
     kind = "fof"
 
     def __init__(self, params: FOFParams, *, period: float, n_channels: int = 1) -> None:
-        if not period > 0:
-            raise ValueError(f"fof period must be > 0, got {period}")
-        if not n_channels >= 1:
-            raise ValueError(f"fof n_channels must be >= 1, got {n_channels}")
+        super().__init__(period=period, n_channels=n_channels)
         self.params = params
-        self.period = float(period)
-        self.n_channels = int(n_channels)
         self._tau = params.tau
         self._decay = math.exp(-self.period / params.tau)
-        self._x = [0.0] * self.n_channels
-        self._dx = [0.0] * self.n_channels
-        self._v_prev = [0.0] * self.n_channels
-        self._started = [False] * self.n_channels
 
-    def reset(self) -> None:
-        """Forget the state: the next update restarts every channel on its input."""
-        self._x = [0.0] * self.n_channels
-        self._dx = [0.0] * self.n_channels
-        self._v_prev = [0.0] * self.n_channels
-        self._started = [False] * self.n_channels
-
-    @property
-    def value(self) -> npt.NDArray[np.float64]:
-        """Filtered value x of every channel, shape (n_channels,)."""
-        return np.array(self._x)
-
-    @property
-    def derivative(self) -> npt.NDArray[np.float64]:
-        """Derivative estimate (v − x)/τ of every channel, shape (n_channels,)."""
-        return np.array(self._dx)
-
-    def update(
-        self, values: npt.ArrayLike
-    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-        """Feed the current input of every channel; return (x, dx/dt), each (n_channels,).
-
-        Parameters
-        ----------
-        values : array_like, shape (n_channels,)
-            Current input of every channel, in the input's unit.
-        """
-        v = np.asarray(values, dtype=np.float64).reshape(self.n_channels)
-        for i in range(self.n_channels):
-            self.update_channel(i, float(v[i]))
-        return self.value, self.derivative
-
-    def update_channel(self, channel: int, value: float) -> tuple[float, float]:
-        """Feed one channel's current input; return its (x, dx/dt) as floats.
-
-        Parameters
-        ----------
-        channel : int
-            Channel index, 0 <= channel < n_channels.
-        value : float
-            Its current input.
-        """
-        if not self._started[channel]:
-            self._started[channel] = True
-            self._x[channel] = value
-            self._v_prev[channel] = value
-            self._dx[channel] = 0.0
-            return value, 0.0
+    def _advance(self, x: float, dx: float, v_prev: float, v: float) -> tuple[float, float]:
+        # exact zero-order-hold solution of τẋ + x = v for v ramping from v_prev to v
         tau = self._tau
-        v0 = self._v_prev[channel]
-        r = (value - v0) / self.period
-        x = value - r * tau + (self._x[channel] - v0 + r * tau) * self._decay
-        dx = (value - x) / tau
-        self._x[channel] = x
-        self._dx[channel] = dx
-        self._v_prev[channel] = value
-        return x, dx
+        r = (v - v_prev) / self.period
+        x = v - r * tau + (x - v_prev + r * tau) * self._decay
+        return x, (v - x) / tau
 
 
 __all__ = ["FOFParams", "FirstOrderFilter"]
