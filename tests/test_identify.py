@@ -46,9 +46,51 @@ def test_inertias_and_damping_are_the_model_s(report: IdentificationReport) -> N
     lp = report.lumped
     assert lp.motor_inertia == pytest.approx(g.gear_ratio**2 * g.motor_inertia, rel=1e-3)
     assert lp.load_inertia == pytest.approx(g.load_inertia, rel=1e-9)
-    assert lp.motor_damping == pytest.approx(lp.gear_ratio**2 * g.motor_damping, rel=1e-2)
-    # The coast-down of the whole train sees the sum of the bearing dampings.
-    assert report.coastdown_damping == pytest.approx(lp.load_damping + 4 * lp.motor_damping, rel=0.2)
+    assert report.bearing_motor_damping == pytest.approx(lp.gear_ratio**2 * g.motor_damping, rel=1e-2)
+    assert lp.motor_damping == pytest.approx(
+        report.bearing_motor_damping + report.mesh_loss_damping / 4, rel=1e-12
+    )
+    # The coast-down of the whole train (meshes nearly unloaded) sees the bearings' sum.
+    bearings = lp.load_damping + 4 * report.bearing_motor_damping
+    assert report.coastdown_damping == pytest.approx(bearings, rel=0.2)
+
+
+def test_loaded_meshes_lose_momentum_the_bearings_do_not(report: IdentificationReport) -> None:
+    """Driven, the twin loses several times the coast-down's excess over the bearings, at
+    every constant speed, and its viscous equivalent is of the order of L/w there."""
+    lp = report.lumped
+    bearings = lp.load_damping + 4 * report.bearing_motor_damping
+    coast_excess = report.coastdown_damping - bearings
+    assert report.mesh_loss_damping > 3 * max(coast_excess, 0.0)
+    per_speed = np.array(report.steady_loss_torque) / np.array(report.steady_loss_speed)
+    assert np.all(per_speed > 0)
+    assert per_speed.min() / 3 < report.mesh_loss_damping < 3 * per_speed.max()
+
+
+def test_mesh_loss_is_per_loaded_mesh(report: IdentificationReport) -> None:
+    """One mesh alone, at the same mesh torque and speed, loses a quarter of what four lose:
+    the loss belongs to each mesh, hence to the per-pinion term b_i (module notes)."""
+    g = GearTrainSpec()
+    touch = [ident._touch_angle(ident._Rig(g), 0, +1.0)]
+    speed = report.steady_loss_speed[0]
+    one = ident._steady_loss(
+        g, ratio=report.lumped.gear_ratio, touch=touch, speed=speed, seconds=ident.STEADY_SECONDS,
+        torque=report.steady_loss_mesh_torque / report.lumped.gear_ratio, single_mesh=True,
+    )  # fmt: skip
+    assert one == pytest.approx(report.steady_loss_torque[0] / 4, rel=0.15)
+
+
+def test_mesh_loss_balance_removes_the_bearings_exactly(report: IdentificationReport) -> None:
+    """Ten times the motor bearing damping (4·n²·Δd = 0.09 N·m·s/rad, ten times b_x) moves b_x
+    by a few per cent (measured ~6 %, the train running a little differently), not by the
+    added damping: the momentum balance books the bearings exactly, so what is left is the
+    meshes' own loss."""
+    g = GearTrainSpec()
+    heavy = GearTrainSpec(motor_damping=10 * g.motor_damping)
+    again = ident._reversing_loss_damping(heavy, ratio=report.lumped.gear_ratio, amplitude=2.5)
+    added = 4 * g.gear_ratio**2 * (heavy.motor_damping - g.motor_damping)
+    assert added > 5 * report.mesh_loss_damping
+    assert again == pytest.approx(report.mesh_loss_damping, rel=0.15)
 
 
 def test_stiffness_predicts_the_static_deflection_at_another_torque(report) -> None:

@@ -24,7 +24,38 @@ Experiments (ours; each a few thousand physics steps)
   J_m = M[load, load].
 * **Bearing damping** per side from the model's joint damping (referred: n²·d_motor), and a
   coast-down check of their sum: the whole train spinning with no torque decays at
-  d(w)/dt = -(b_m + 4 b_i)/(J_m + 4 J_i) · w.
+  d(w)/dt = -(b_m + 4·n²·d_motor)/(J_m + 4 J_i) · w. The meshes carry almost nothing while
+  coasting, so this does not see the loss below.
+* **Loaded-mesh loss** (ours). While its teeth carry torque, the twin loses load-referred
+  momentum that no bearing accounts for, the more the more torque a mesh carries. Tooth
+  friction is zero: it comes from the soft contact on the faceted flanks and depends on the
+  timestep too (at 0.25 ms about two thirds of the 0.5 ms loss at 1 rad/s); the mechanism is
+  not pinned down further. It is measured by momentum balance on the running train: with
+  p = J_m·w_m + n·J_rotor·Σφ̇_i the mesh forces
+  cancel in dp/dt but for this loss, the drive and bearing impulses are exact
+  (:class:`_MomentumBalance`), so the residual is the momentum the meshes lost.
+
+  - Its law, at constant speed (each motor driving tau = torque_limit/2, the load braked by
+    4·n·tau): the loss torque L grows with the mesh torque and less than linearly with speed
+    (default rig, 12.5 N·m per mesh: L ≈ 0.038, 0.058, 0.079 N·m at 1, 2, 4 rad/s; at 5 N·m
+    per mesh roughly half of that), so it is not viscous. These points are reported
+    (``steady_loss_*``), not used.
+  - The lumped model has only viscous losses, so :func:`identify` gives it the viscous
+    equivalent b_x of the loss under the drive it is compared with: tau_i = (torque_limit/2)·
+    cos(2π·2 Hz·t) on every motor from rest, 1.5 s, six torque reversals each crossing every
+    gap; b_x is the least-squares fit of L = b_x·w to the loss over 25 ms windows (default
+    rig ≈ 0.009 N·m·s/rad). It is drive-specific: the same fit at 1 Hz gives ≈ 0.006, at 3 Hz
+    ≈ 0.013, over the loaded stretches alone (mesh torque high) ≈ 0.018, because the loss is
+    not viscous.
+  - Where it goes: **motor_damping**, b_x/4 per motor. The loss happens at each loaded mesh
+    and scales with the number of them (motor 1 alone in mesh, same mesh torque and speed,
+    loses a quarter of what four meshes lose: 0.0091 against 0.0375 N·m at 1 rad/s), and
+    b_i is the lumped model's per-pinion term; it vanishes when a mesh opens, and b_i then
+    acts only on that free pinion (J_i/b_i ≈ 10 s, nothing over a millisecond gap crossing),
+    whereas on b_m it would keep braking the load with every gap open. In rigid motion only
+    b_m + 4·b_i matters, so the split shows only in the mesh states: with the loss on the
+    motors the backlash states z_i follow the twin slightly better (0.33·α against 0.35·α in
+    tests/test_twin_vs_lumped.py).
 """
 
 from __future__ import annotations
@@ -75,7 +106,17 @@ class IdentificationReport:
         transient's peak deflection, rad).
     damping_fit_peak : float
     coastdown_damping : float
-        Total damping b_m + 4·b_i measured by coast-down, N·m·s/rad load-referred.
+        Total damping measured by coast-down, N·m·s/rad load-referred: the bearings'
+        b_m + 4·n²·d_motor (the meshes are nearly unloaded while coasting).
+    mesh_loss_damping : float
+        b_x, viscous equivalent of the four loaded meshes' loss under the reversing drive
+        (module notes), N·m·s/rad load-referred; ``lumped.motor_damping`` holds the bearing
+        part plus b_x/4 (b_x clipped at 0).
+    steady_loss_mesh_torque : float
+        Torque each mesh carries in the constant-speed loss points, N·m load side (n·tau).
+    steady_loss_speed, steady_loss_torque : tuple of floats
+        Load speeds (rad/s) and the loss torque of the four meshes measured at each, N·m
+        load-referred (documents the law: L/w falls with speed, so the loss is not viscous).
     physics_timestep : float
         s, the timestep the numbers were measured at (k and c depend on it).
     mujoco_version : str
@@ -94,6 +135,10 @@ class IdentificationReport:
     damping_fit_rms: float
     damping_fit_peak: float
     coastdown_damping: float
+    mesh_loss_damping: float
+    steady_loss_mesh_torque: float
+    steady_loss_speed: tuple[float, ...]
+    steady_loss_torque: tuple[float, ...]
     physics_timestep: float
     mujoco_version: str
     geometry: dict[str, Any]
@@ -116,7 +161,8 @@ class IdentificationReport:
             )
         kw = dict(data)
         kw["lumped"] = LumpedParams(**data["lumped"])
-        for key in ("free_play", "free_play_centre", "stiffness_torque", "stiffness_deflection"):
+        for key in ("free_play", "free_play_centre", "stiffness_torque", "stiffness_deflection",
+                    "steady_loss_speed", "steady_loss_torque"):
             kw[key] = tuple(float(v) for v in data[key])
         kw["geometry"] = dict(data["geometry"])
         return cls(**kw)
@@ -131,6 +177,10 @@ class IdentificationReport:
         """A few human-readable lines."""
         lp = self.lumped
         fp = ", ".join(f"{v * 1e3:.4f}" for v in self.free_play)
+        loss = ", ".join(
+            f"L({w:g} rad/s) = {t:.3g} N·m (L/w {t / w:.3g})"
+            for w, t in zip(self.steady_loss_speed, self.steady_loss_torque, strict=True)
+        )
         return "\n".join([
             f"gear ratio       n   = {lp.gear_ratio:.5f}  (declared {self.gear_ratio_declared:g})",
             f"free play (load held) = [{fp}] mrad  (declared {self.free_play_declared * 1e3:.4f})",
@@ -140,13 +190,24 @@ class IdentificationReport:
             f"mesh damping     c   = {lp.mesh_damping:.4g} N·m·s/rad "
             f"(fit rms {self.damping_fit_rms / self.damping_fit_peak:.1%} of peak)",
             f"inertias  J_i = {lp.motor_inertia:.5g}, J_m = {lp.load_inertia:.5g} kg·m² (load-referred)",
-            f"bearing damping b_i = {lp.motor_damping:.4g}, b_m = {lp.load_damping:.4g} N·m·s/rad; "
-            f"coast-down total {self.coastdown_damping:.4g} "
-            f"(model {lp.load_damping + 4 * lp.motor_damping:.4g})",
+            f"damping b_i = {lp.motor_damping:.4g} (bearing {self.bearing_motor_damping:.4g} + "
+            f"mesh loss b_x/4), b_m = {lp.load_damping:.4g} N·m·s/rad",
+            f"mesh loss b_x     = {self.mesh_loss_damping:.4g} N·m·s/rad (four loaded meshes, "
+            f"viscous equivalent under the reversing drive)",
+            f"  at constant speed, {self.steady_loss_mesh_torque:.3g} N·m per mesh: " + loss,
+            f"coast-down total  = {self.coastdown_damping:.4g} N·m·s/rad "
+            f"(bearings b_m + 4·bearing {lp.load_damping + 4 * self.bearing_motor_damping:.4g})",
         ])  # fmt: skip
+
+    @property
+    def bearing_motor_damping(self) -> float:
+        """The bearing part of ``lumped.motor_damping``, N·m·s/rad load-referred (n²·d_motor)."""
+        return self.lumped.motor_damping - max(self.mesh_loss_damping, 0.0) / 4
 
 
 STATIC_SPEED = 2.0  # rad/s, load side, during the stiffness points (see _static_point)
+STEADY_SPEEDS = (1.0, 2.0, 4.0)  # rad/s, load side, of the constant-speed mesh-loss points
+STEADY_SECONDS = 0.4  # s per point: >= 6 tooth pitches at 1 rad/s
 
 
 class _Rig:
@@ -318,12 +379,123 @@ def _coastdown(geometry: GearTrainSpec, speed: float, seconds: float) -> float:
     return j_total * math.log(w0 / w1) / seconds
 
 
+class _MomentumBalance:
+    """Load-referred momentum residual of the running rig (ours, METHOD.md §1 summed over the
+    five shafts, the internal mesh forces cancelling but for what the meshes lose)::
+
+        p = J_m·w_m + n·J_rotor·sum_i(phi_dot_i)
+        R(t) = p(t) - p(0) - [impulse of the drive and brake] + b_m·Δθ_m + n·d_motor·sum_i Δphi_i
+             = -(momentum the meshes lost)
+
+    The bearing terms are exact displacements: MuJoCo's implicit joint damping acts at the new
+    velocity, the one that also moves the angles. ``impulse`` is accumulated by the caller.
+    """
+
+    def __init__(self, rig: _Rig, ratio: float) -> None:
+        self.rig = rig
+        self.ratio = ratio
+        full = np.zeros((rig.m.nv, rig.m.nv))
+        mujoco.mj_forward(rig.m, rig.d)
+        mujoco.mj_fullM(rig.m, rig.d, full)
+        self.j_rotor = full[rig.motor_v, rig.motor_v].copy()
+        self.j_m = float(full[rig.load_v, rig.load_v])
+        self.d_motor = rig.m.dof_damping[rig.motor_v].copy()
+        self.d_load = float(rig.m.dof_damping[rig.load_v])
+        self.p0 = self._momentum()
+        self.q0 = rig.d.qpos.copy()
+
+    def _momentum(self) -> float:
+        d, rig = self.rig.d, self.rig
+        return self.j_m * float(d.qvel[rig.load_v]) + self.ratio * float(self.j_rotor @ d.qvel[rig.motor_v])
+
+    def residual(self, impulse: float) -> float:
+        """R now, given the drive + brake impulse since construction, N·m·s load-referred."""
+        rig = self.rig
+        dq = rig.d.qpos - self.q0
+        bearing = self.d_load * dq[rig.load_q] + self.ratio * float(self.d_motor @ dq[rig.motor_q])
+        return self._momentum() - self.p0 - impulse + bearing
+
+
+def _steady_loss(
+    geometry: GearTrainSpec, *, ratio: float, touch: list[float], torque: float, speed: float,
+    seconds: float, single_mesh: bool = False,
+) -> float:
+    """Loss torque of the loaded meshes at constant ``speed`` (rad/s, load side), N·m
+    load-referred: each motor in mesh (all four, or motor 1 alone with ``single_mesh``) drives
+    ``torque`` (N·m, motor side) and the load is braked by as much, so the train turns steadily
+    with each mesh carrying n·torque; ``touch`` are the pinions' touch angles (rad, load side)
+    on the driving flank, where they start. L is minus the least-squares slope of the momentum
+    residual (:class:`_MomentumBalance`) against time, which averages out the tooth-passing
+    ripple of p."""
+    rig = _Rig(geometry, single_mesh=single_mesh)
+    rig.reset()
+    d = rig.d
+    driven = rig.motor_q[:1] if single_mesh else rig.motor_q
+    d.qpos[driven] = np.asarray(touch[: driven.size]) * rig.n
+    d.qvel[rig.load_v] = speed
+    d.qvel[rig.motor_v[: driven.size]] = rig.n * speed
+    d.ctrl[rig.act[: driven.size]] = torque
+    d.qfrc_applied[rig.load_v] = -driven.size * ratio * torque
+    dt = geometry.physics_timestep
+    mujoco.mj_step(rig.m, d, nstep=round(0.02 / dt))  # settle from the exact-touch start
+    balance = _MomentumBalance(rig, ratio)
+    stride = 5  # residual every 5th step: plenty for a straight line, less Python
+    t = np.arange(1, round(seconds / dt / stride) + 1) * (stride * dt)
+    residual = np.empty(t.size)
+    for k in range(t.size):
+        mujoco.mj_step(rig.m, d, nstep=stride)
+        residual[k] = balance.residual(0.0)  # drive and brake cancel
+    slope, _ = np.polyfit(t, residual, 1)
+    return float(-slope)
+
+
+REVERSING_FREQUENCY = 2.0  # Hz, the reversing drive of the mesh-loss fit (see identify())
+REVERSING_SECONDS = 1.5  # s: three periods, six torque reversals
+LOSS_WINDOW = 0.025  # s, > one tooth pitch at the drive's peak speed (~3 rad/s: 20 ms)
+
+
+def _reversing_loss_damping(geometry: GearTrainSpec, *, ratio: float, amplitude: float) -> float:
+    """Viscous equivalent b_x (N·m·s/rad, load-referred, all four meshes) of the mesh loss
+    under the reversing drive tau_i = amplitude·cos(2π·f·t) on every motor from rest mid-gap.
+
+    Over consecutive windows of ``LOSS_WINDOW`` the momentum residual (:class:`_MomentumBalance`)
+    changes by ΔR_w = -∫L dt and the load turns by Δθ_w = ∫w dt; b_x is the least-squares
+    ΔR_w = -b_x·Δθ_w, i.e. the viscous law L = b_x·w fitted to the loss rate. (A fit of R
+    itself against θ_m weighs the run by where the load happens to be: it moved by up to 40 %
+    when the bearing damping was changed, the windowed fit by under 10 %.)
+    """
+    rig = _Rig(geometry)
+    rig.reset()
+    d = rig.d
+    balance = _MomentumBalance(rig, ratio)
+    dt = geometry.physics_timestep
+    per_window = max(1, round(LOSS_WINDOW / dt))
+    n_windows = round(REVERSING_SECONDS / dt) // per_window
+    residual = np.zeros(n_windows + 1)
+    angle = np.zeros(n_windows + 1)
+    impulse = 0.0
+    omega = 2.0 * math.pi * REVERSING_FREQUENCY
+    k = 0
+    for w in range(1, n_windows + 1):
+        for _ in range(per_window):
+            tau = amplitude * math.cos(omega * k * dt)
+            d.ctrl[rig.act] = tau
+            impulse += 4.0 * ratio * tau * dt  # held over the step, as MuJoCo integrates it
+            mujoco.mj_step(rig.m, d)
+            k += 1
+        residual[w] = balance.residual(impulse)
+        angle[w] = d.qpos[rig.load_q]
+    d_residual, d_angle = np.diff(residual), np.diff(angle)
+    return float(-(d_angle @ d_residual) / (d_angle @ d_angle))
+
+
 def identify(geometry: GearTrainSpec, *, torque_limit: float = 5.0) -> IdentificationReport:
-    """Measure the lumped parameters of ``geometry`` on the twin (a second or two of CPU).
+    """Measure the lumped parameters of ``geometry`` on the twin (about a second of CPU).
 
     ``torque_limit`` (N·m, motor side) sets the test torques: the static stiffness points at
     20 %, 50 % and 80 % of it (below ~20 % the facets' µrad transmission error is a large part
-    of the deflection), the ratio drive and the damping step at 10 %.
+    of the deflection), the ratio drive and the damping step at 10 %, the mesh-loss drives
+    (reversing and constant-speed) at 50 %, the amplitude the lumped model is compared at.
     """
     if not torque_limit > 0:
         raise ValueError(f"identify.torque_limit must be > 0, got {torque_limit}")
@@ -369,6 +541,15 @@ def identify(geometry: GearTrainSpec, *, torque_limit: float = 5.0) -> Identific
     b_m = float(rig.m.dof_damping[rig.load_v])
     coast = _coastdown(g, speed=10.0, seconds=1.0)
 
+    # Loaded-mesh loss: its viscous equivalent under the reversing drive goes into b_i (one
+    # quarter per motor, module notes); the constant-speed points document its real law.
+    drive = 0.5 * torque_limit
+    loss_damping = _reversing_loss_damping(g, ratio=ratio, amplitude=drive)
+    loss_torque = tuple(
+        _steady_loss(g, ratio=ratio, touch=plus, torque=drive, speed=w, seconds=STEADY_SECONDS)
+        for w in STEADY_SPEEDS
+    )
+
     lumped = LumpedParams(
         gear_ratio=ratio,
         motor_inertia=j_i,
@@ -376,7 +557,7 @@ def identify(geometry: GearTrainSpec, *, torque_limit: float = 5.0) -> Identific
         mesh_stiffness=k,
         mesh_damping=c,
         backlash_half_width=0.5 * float(np.mean(free_play)),
-        motor_damping=b_i,
+        motor_damping=b_i + max(loss_damping, 0.0) / 4,
         load_damping=b_m,
     )
     geometry_dict = dataclasses.asdict(g)
@@ -393,6 +574,10 @@ def identify(geometry: GearTrainSpec, *, torque_limit: float = 5.0) -> Identific
         damping_fit_rms=rms,
         damping_fit_peak=float(np.max(np.abs(delta))),
         coastdown_damping=coast,
+        mesh_loss_damping=loss_damping,
+        steady_loss_mesh_torque=ratio * drive,
+        steady_loss_speed=STEADY_SPEEDS,
+        steady_loss_torque=loss_torque,
         physics_timestep=g.physics_timestep,
         mujoco_version=mujoco.__version__,
         geometry=geometry_dict,
