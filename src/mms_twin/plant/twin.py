@@ -294,7 +294,11 @@ class TwinPlant:
 
     # ------------------------------------------------------------------ Plant protocol
     def reset(self, rng: np.random.Generator) -> Measurement:
-        """All joints at zero (every pinion mid-gap), at rest; randomness from ``rng``."""
+        """All joints at zero (every pinion mid-gap), at rest; disturbance phases and sensor
+        noise from independent children of ``rng``, spawned in the order the lumped plant
+        spawns them (disturbance, then sensors), so both plants reset with the same seed see
+        the same disturbance and noise realisations."""
+        disturbance_rng, sensor_rng = rng.spawn(2)
         m, d = self._model, self._data
         mujoco.mj_resetData(m, d)
         mujoco.mj_forward(m, d)
@@ -303,10 +307,10 @@ class TwinPlant:
         self._penetration = 0.0
         self._warnings0 = self._warning_count.tolist()
         self._bristle[:] = 0.0
-        self._disturbance.reset(rng)
+        self._disturbance.reset(disturbance_rng)
         self._reset_done = True
         return self._encoders.reset(
-            rng, time=0.0, motor_angles=self.motor_angles(), load_angle=self.load_angle()
+            sensor_rng, time=0.0, motor_angles=self.motor_angles(), load_angle=self.load_angle()
         )
 
     def step(
