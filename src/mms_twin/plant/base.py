@@ -82,7 +82,9 @@ class LumpedParams:
     backlash_half_width : float
         alpha, rad, load side (free play of one pinion is 2*alpha).
     motor_damping, load_damping : float
-        Bearing viscous damping, N·m·s/rad, load-referred (motor) and load side.
+        Viscous damping, N·m·s/rad, load-referred (motor) and load side: the bearings, and on
+        the motor side also the viscous equivalent of the loss in a loaded mesh (identified on
+        the twin under reversing drive; ``plant/identify.py`` says why it sits there).
     """
 
     gear_ratio: float
