@@ -428,6 +428,26 @@ def test_compare_writes_json_markdown_and_plots(tmp_path):
     assert "comparison.json" in stdout
 
 
+def test_compare_over_seeds_averages_each_controllers_runs(tmp_path):
+    path = write_scenario(tmp_path, "tiny", duration=0.3, recording=False, noise=True)
+    out = tmp_path / "cmp"
+    code, stdout, _ = cli("compare", path, "--controllers", "pid,proposed", "--seeds", "2", "--out", out)
+    assert code == 0
+    per_seed = json.loads((out / "comparison_seeds.json").read_text())
+    mean = json.loads((out / "comparison.json").read_text())
+    for name in ("pid", "proposed"):
+        assert set(per_seed[name]) == {"3", "4"}  # the scenario's seed and the next
+        runs = [read_summary(out / name / f"seed{s}") for s in (3, 4)]
+        assert [r["seed"] for r in runs] == [3, 4]
+        assert [r["metrics"] for r in runs] == [per_seed[name]["3"], per_seed[name]["4"]]
+        assert runs[0]["metrics"]["rms_error"] != runs[1]["metrics"]["rms_error"]  # noise differs
+        assert mean[name]["rms_error"] == pytest.approx(
+            (runs[0]["metrics"]["rms_error"] + runs[1]["metrics"]["rms_error"]) / 2, rel=1e-12
+        )
+    assert "means over seeds 3–4" in (out / "comparison.md").read_text()
+    assert cli("compare", path, "--seeds", "0", "--out", out)[0] == 2
+
+
 def test_compare_refuses_an_unknown_controller_with_exit_2(tmp_path):
     path = write_scenario(tmp_path, "tiny", duration=0.3)
     code, _, stderr = cli("compare", path, "--controllers", "pid,nope", "--out", tmp_path / "cmp")

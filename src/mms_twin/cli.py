@@ -125,10 +125,15 @@ def _cmd_compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if error:
         return _fail(f"--controllers: {error}")
     out_dir = Path(args.out) if args.out else Path(os.environ.get("MMS_TWIN_RUNS", "runs")) / f"{scenario.name}-compare"
-    print(f"comparing {', '.join(names)} on {scenario.name} ...")
+    print(f"comparing {', '.join(names)} on {scenario.name}"
+          f"{f' over {args.seeds} seeds' if args.seeds > 1 else ''} ...")
+    if args.seeds < 1:
+        return _fail(f"--seeds: must be >= 1, got {args.seeds}")
+    if not scenario.outputs.trace:
+        return _fail(f"{args.scenario}: outputs.trace: compare needs trace = true (its plots read the traces)")
     summaries = compare(
-        scenario, names, out_dir=out_dir, jobs=args.jobs, scheduler=args.scheduler,
-        command=_command_line(argv),
+        scenario, names, out_dir=out_dir, seeds=args.seeds, jobs=args.jobs,
+        scheduler=args.scheduler, command=_command_line(argv),
     )
     print((out_dir / "comparison.md").read_text())
     print(f"results in {out_dir}/: comparison.json, comparison.md, *.png, one folder per controller")
@@ -200,6 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario")
     p.add_argument("--controllers", metavar="A,B,...", help="comma-separated names (default: all)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/<scenario>-compare)")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="runs per controller, seeds SEED..SEED+N-1 from the scenario's seed; the table shows means")
     p.add_argument("--jobs", type=int, metavar="N", help="local worker processes (default: cores)")
     p.add_argument("--scheduler", metavar="ADDR", help="Dask scheduler address, to run on a cluster")
     p.set_defaults(func=_cmd_compare)

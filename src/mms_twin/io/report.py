@@ -78,6 +78,7 @@ def write_comparison(
     scenario_name: str,
     backlash_half_width: float,
     command: str,
+    note: str = "",
 ) -> dict[str, Path]:
     """Write the comparison files for one scenario run with several controllers.
 
@@ -94,6 +95,8 @@ def write_comparison(
         alpha, rad, load side, for the ±alpha lines.
     command : str
         The shell command that regenerates this report (quoted in ``comparison.md``).
+    note : str, optional
+        A sentence placed under the table (e.g. how many seeds the metrics average).
 
     Returns
     -------
@@ -113,7 +116,8 @@ def write_comparison(
         + markdown_table(metrics)
         + "\nErrors are load side (e = θ_m − y_d); torques and energies are motor side. "
         "Plots: `error.png`, `reversal.png`, `metrics.png`.\n\n"
-        f"Regenerate with:\n\n```sh\n{command}\n```\n"
+        + (f"{note}\n\n" if note else "")
+        + f"Regenerate with:\n\n```sh\n{command}\n```\n"
     )
     with atomic_path(out / "comparison.md") as tmp:
         tmp.write_text(md, encoding="utf-8")

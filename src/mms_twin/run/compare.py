@@ -1,29 +1,38 @@
-"""Run one scenario per controller and write the comparison (``mms-twin compare``).
+"""Run one scenario per controller (and per seed) and write the comparison (``mms-twin compare``).
 
 Runs are independent processes (MuJoCo objects do not pickle, so each worker builds its own
-from the scenario), or tasks on a Dask cluster when a scheduler address is given. Every run uses
-the scenario's seed, so the controllers see the same noise and disturbances.
+from the resolved scenario), or tasks on a Dask cluster when a scheduler address is given. Every
+controller sees the same seeds, hence the same noise and disturbance realisations. With several
+seeds (``seed, seed + 1, ...`` from the scenario's master seed) the table shows the mean of each
+metric and ``comparison_seeds.json`` keeps every run's metrics.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mms_twin.io.report import write_comparison
-from mms_twin.io.results import read_trace
+from mms_twin.io.results import read_trace, write_json
 from mms_twin.run.runner import run_scenario
 from mms_twin.run.scenario import Scenario, parse_scenario
 
 
-def _run_one(scenario_data: dict[str, Any], controller: str, out_dir: str) -> dict[str, Any]:
+def _run_one(scenario_data: dict[str, Any], controller: str, seed: int, out_dir: str) -> dict[str, Any]:
     """Worker: rebuild the scenario from its resolved dict, run it, return its summary."""
-    scenario = parse_scenario(scenario_data).with_controller(controller)
+    scenario = parse_scenario({**scenario_data, "seed": seed}).with_controller(controller)
     outcome = run_scenario(scenario, out_dir=out_dir, quiet=True)
     return outcome.summary
+
+
+def _mean_metrics(runs: Sequence[dict[str, Any]]) -> dict[str, float]:
+    keys = runs[0]["metrics"].keys()
+    return {k: float(np.mean([r["metrics"][k] for r in runs])) for k in keys}
 
 
 def compare(
@@ -31,57 +40,88 @@ def compare(
     controllers: Sequence[str],
     *,
     out_dir: str | Path,
+    seeds: int = 1,
     jobs: int | None = None,
     scheduler: str | None = None,
     command: str = "",
-    log=print,
+    log: Callable[[str], None] = print,
 ) -> dict[str, dict[str, Any]]:
-    """Run ``scenario`` once per controller; write ``comparison.json``, ``comparison.md`` and
-    PNG plots into ``out_dir``; return controller → summary.
+    """Run ``scenario`` once per controller and seed; write ``comparison.json`` (controller →
+    metrics, averaged over seeds), ``comparison.md``, PNG plots (first seed) and, with several
+    seeds, ``comparison_seeds.json`` into ``out_dir``. Returns controller → summary of the first
+    seed's run.
 
-    ``jobs`` local worker processes (default: one per core, at most one per controller);
-    ``scheduler`` a Dask scheduler address (``tcp://host:8786``) to run on a cluster instead.
+    Parameters
+    ----------
+    seeds : int
+        Runs per controller, with seeds ``scenario.seed + k``, k = 0..seeds−1.
+    jobs : int, optional
+        Local worker processes (default: one per core, at most one per run).
+    scheduler : str, optional
+        A Dask scheduler address (``tcp://host:8786``) to run on a cluster instead.
     """
+    if seeds < 1:
+        raise ValueError(f"compare.seeds must be >= 1, got {seeds}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     data = scenario.resolved()
-    runs = {name: str(out_dir / name) for name in controllers}
-    summaries: dict[str, dict[str, Any]] = {}
+    seed_list = [scenario.seed + k for k in range(seeds)]
+    runs = {
+        (name, seed): str(out_dir / name if seeds == 1 else out_dir / name / f"seed{seed}")
+        for name in controllers
+        for seed in seed_list
+    }
+    summaries: dict[tuple[str, int], dict[str, Any]] = {}
+
+    def done(key: tuple[str, int], summary: dict[str, Any]) -> None:
+        summaries[key] = summary
+        name, seed = key
+        label = name if seeds == 1 else f"{name} seed {seed}"
+        log(f"  {label}: {summary['termination']}, rms {summary['metrics']['rms_error']:.3g} rad "
+            f"({len(summaries)}/{len(runs)})")
+
     if scheduler:
         try:
             from dask.distributed import Client
         except ImportError:
-            raise RuntimeError(
-                "--scheduler needs Dask: pip install 'dask[distributed]'"
-            ) from None
+            raise RuntimeError("--scheduler needs Dask: pip install 'dask[distributed]'") from None
         with Client(scheduler) as client:
-            futures = {n: client.submit(_run_one, data, n, d, pure=False) for n, d in runs.items()}
-            for name, fut in futures.items():
-                summaries[name] = fut.result()
-                log(f"  {name}: done")
+            futures = {key: client.submit(_run_one, data, *key, d, pure=False) for key, d in runs.items()}
+            for key, fut in futures.items():
+                done(key, fut.result())
     else:
         jobs = jobs or min(len(runs), os.cpu_count() or 1)
         if jobs <= 1:
-            for name, d in runs.items():
-                summaries[name] = _run_one(data, name, d)
-                log(f"  {name}: rms {summaries[name]['metrics']['rms_error']:.3g} rad")
+            for key, d in runs.items():
+                done(key, _run_one(data, *key, d))
         else:
             with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
-                futures = {pool.submit(_run_one, data, n, d): n for n, d in runs.items()}
+                futures = {pool.submit(_run_one, data, *key, d): key for key, d in runs.items()}
                 for fut in concurrent.futures.as_completed(futures):
-                    name = futures[fut]
-                    summaries[name] = fut.result()
-                    log(f"  {name}: rms {summaries[name]['metrics']['rms_error']:.3g} rad")
-    summaries = {name: summaries[name] for name in controllers}
+                    done(futures[fut], fut.result())
+
+    first = seed_list[0]
     results = {
-        name: (s["metrics"], read_trace(Path(runs[name]) / "trace.parquet"))
-        for name, s in summaries.items()
+        name: (
+            _mean_metrics([summaries[(name, s)] for s in seed_list]),
+            read_trace(Path(runs[(name, first)]) / "trace.parquet"),
+        )
+        for name in controllers
     }
+    note = ""
+    if seeds > 1:
+        write_json(
+            out_dir / "comparison_seeds.json",
+            {name: {str(s): summaries[(name, s)]["metrics"] for s in seed_list} for name in controllers},
+        )
+        note = (f"Metrics are means over seeds {seed_list[0]}–{seed_list[-1]} ({seeds} runs per "
+                f"controller; each run in `comparison_seeds.json`); plots show seed {first}.")
     write_comparison(
         out_dir,
         results,
         scenario_name=scenario.name,
-        backlash_half_width=summaries[controllers[0]]["design"]["backlash_half_width"],
+        backlash_half_width=summaries[(controllers[0], first)]["design"]["backlash_half_width"],
         command=command,
+        note=note,
     )
-    return summaries
+    return {name: summaries[(name, first)] for name in controllers}
