@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from mms_twin.plant.geometry import GearTrainSpec
@@ -29,3 +31,25 @@ def test_bare_rate_is_positive_and_consistent() -> None:
     assert rate["steps_per_second"] > 0
     assert rate["real_time_factor"] == pytest.approx(rate["steps_per_second"] * rate["physics_timestep"])
     assert rate["mean_contacts"] > 0
+
+
+def test_render_draws_the_gear_train_headless(tmp_path):
+    """`mms-twin model render` in a fresh process (MuJoCo picks its GL backend at import)."""
+    import subprocess
+    import sys
+
+    from matplotlib.image import imread
+
+    out = tmp_path / "gears.png"
+    env = {k: v for k, v in os.environ.items() if k not in {"DISPLAY", "MUJOCO_GL"}}
+    proc = subprocess.run(
+        [sys.executable, "-m", "mms_twin.cli", "model", "render", "--out", str(out), "--width", "160", "--height", "120"],
+        capture_output=True, text=True, env=env, timeout=120,
+    )
+    if proc.returncode == 2 and "OpenGL" in proc.stderr:
+        pytest.skip(f"no headless OpenGL here: {proc.stderr.strip()}")
+    assert proc.returncode == 0, proc.stderr
+    image = imread(out)
+    assert image.shape[:2] == (120, 160)
+    # not a blank frame: the gears are lit, the background is dark
+    assert image[..., :3].std() > 0.05

@@ -142,6 +142,8 @@ def _cmd_compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 
 def _cmd_model(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    if args.model_command == "render" and not os.environ.get("DISPLAY") and "mujoco" not in sys.modules:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless: MuJoCo picks its GL backend at import
     from mms_twin.plant import model_tools
     from mms_twin.plant.geometry import GearTrainSpec
 
@@ -150,6 +152,12 @@ def _cmd_model(args: argparse.Namespace, argv: Sequence[str]) -> int:
         print(model_tools.check(geometry))
     elif args.model_command == "export":
         path = model_tools.export(args.out)
+        print(f"wrote {path}")
+    elif args.model_command == "render":
+        try:
+            path = model_tools.render(args.out, geometry, width=args.width, height=args.height)
+        except RuntimeError as err:
+            return _fail(f"model render: {err}")
         print(f"wrote {path}")
     elif args.model_command == "identify":
         from mms_twin.plant.identify import DEFAULT_IDENTIFIED_PATH, identify, write_identified
@@ -217,6 +225,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--scenario", help="use this scenario's geometry instead of the default")
     m = msub.add_parser("export", help="regenerate models/mms4.xml from the generator")
     m.add_argument("--out", metavar="PATH", help="write here instead of models/mms4.xml")
+    m = msub.add_parser("render", help="render the gear train at rest to a PNG (headless: EGL)")
+    m.add_argument("--scenario", help="use this scenario's geometry instead of the default")
+    m.add_argument("--out", metavar="PNG", default="gear_train.png", help="image path (default gear_train.png)")
+    m.add_argument("--width", type=int, default=640)
+    m.add_argument("--height", type=int, default=480)
     m = msub.add_parser("identify", help="measure ratio, free play, mesh stiffness/damping, inertias on the twin")
     m.add_argument("--scenario", help="use this scenario's geometry instead of the default")
     m.add_argument("--write", action="store_true", help="write models/mms4.identified.json for scenarios to use")

@@ -25,6 +25,39 @@ def export(path: str | Path | None = None, geometry: GearTrainSpec | None = None
     return target
 
 
+def render(
+    path: str | Path,
+    geometry: GearTrainSpec | None = None,
+    *,
+    width: int = 640,
+    height: int = 480,
+) -> Path:
+    """Render the gear train at rest (MuJoCo's default free camera) to a PNG file.
+
+    Needs an OpenGL context: a display, or ``MUJOCO_GL=egl``/``osmesa`` set before MuJoCo is
+    imported (``mms-twin model render`` sets ``egl`` when there is no display). Raises
+    RuntimeError saying so when none can be made.
+    """
+    from matplotlib.image import imsave
+
+    model = build_model(GearTrainSpec() if geometry is None else geometry)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    try:
+        renderer = mujoco.Renderer(model, height, width)
+    except Exception as err:  # MuJoCo raises FatalError or a GL library error
+        raise RuntimeError(
+            f"no OpenGL context for rendering ({err}); set MUJOCO_GL=egl or osmesa, or run with a display"
+        ) from None
+    with renderer:
+        renderer.update_scene(data)
+        image = renderer.render()
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    imsave(target, image)
+    return target
+
+
 def check(geometry: GearTrainSpec | None = None, *, seconds: float = 0.2) -> str:
     """Build the model, compare the committed file with the generator, drive it ``seconds``.
 
