@@ -20,7 +20,6 @@ Kinds
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Sequence
 from typing import Literal
 
@@ -35,21 +34,14 @@ _FORBID = ConfigDict(extra="forbid")
 SENSOR_NAMES = ("load", *MOTOR_NAMES)
 
 
-def _check_window(start: float, end: float | None) -> None:
-    if start < 0:
-        raise ValueError(f"faults[].start must be >= 0, got {start}")
-    if end is not None and end <= start:
-        raise ValueError(f"faults[].end must be > start={start}, got {end}")
-
-
 def _check_motor(motor: str) -> None:
     if motor not in MOTOR_NAMES:
         raise ValueError(f"faults[].motor must be one of {', '.join(MOTOR_NAMES)}, got {motor!r}")
 
 
-@dataclasses.dataclass(frozen=True)
-class LoadTorqueFault:
-    """External load torque ``torque`` N·m on [start, end) s.
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class _Window:
+    """The time window [start, end) of a fault, s.
 
     Attributes
     ----------
@@ -57,55 +49,63 @@ class LoadTorqueFault:
         s, the fault acts from here.
     end : float or None
         s, the fault ends here (omitted: lasts to the end of the run).
+    """
+
+    __pydantic_config__ = _FORBID
+    start: float
+    end: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.start < 0:
+            raise ValueError(f"faults[].start must be >= 0, got {self.start}")
+        if self.end is not None and self.end <= self.start:
+            raise ValueError(f"faults[].end must be > start={self.start}, got {self.end}")
+
+    def active(self, time: float) -> bool:
+        """Whether the fault acts at ``time`` (s)."""
+        return self.start <= time and (self.end is None or time < self.end)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class LoadTorqueFault(_Window):
+    """External load torque ``torque`` N·m on [start, end) s.
+
+    Attributes
+    ----------
     torque : float
         N·m, load side, + along +load_angle.
     """
 
     __pydantic_config__ = _FORBID
     kind: Literal["load_torque"]
-    start: float
     torque: float
-    end: float | None = None
-
-    def __post_init__(self) -> None:
-        _check_window(self.start, self.end)
 
 
-@dataclasses.dataclass(frozen=True)
-class MotorLossFault:
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class MotorLossFault(_Window):
     """Drive ``motor`` delivers no torque on [start, end) s.
 
     Attributes
     ----------
-    start : float
-        s, the fault acts from here.
-    end : float or None
-        s, the fault ends here (omitted: lasts to the end of the run).
     motor : str
         motor1..motor4.
     """
 
     __pydantic_config__ = _FORBID
     kind: Literal["motor_loss"]
-    start: float
     motor: str
-    end: float | None = None
 
     def __post_init__(self) -> None:
-        _check_window(self.start, self.end)
+        super().__post_init__()
         _check_motor(self.motor)
 
 
-@dataclasses.dataclass(frozen=True)
-class MotorGainFault:
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class MotorGainFault(_Window):
     """Drive ``motor`` delivers ``gain`` × command on [start, end) s.
 
     Attributes
     ----------
-    start : float
-        s, the fault acts from here.
-    end : float or None
-        s, the fault ends here (omitted: lasts to the end of the run).
     motor : str
         motor1..motor4.
     gain : float
@@ -114,40 +114,32 @@ class MotorGainFault:
 
     __pydantic_config__ = _FORBID
     kind: Literal["motor_gain"]
-    start: float
     motor: str
     gain: float
-    end: float | None = None
 
     def __post_init__(self) -> None:
-        _check_window(self.start, self.end)
+        super().__post_init__()
         _check_motor(self.motor)
         if self.gain < 0:
             raise ValueError(f"faults[].gain must be >= 0, got {self.gain}")
 
 
-@dataclasses.dataclass(frozen=True)
-class EncoderFreezeFault:
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class EncoderFreezeFault(_Window):
     """Encoder ``sensor`` repeats its last reading on [start, end) s.
 
     Attributes
     ----------
-    start : float
-        s, the fault acts from here.
-    end : float or None
-        s, the fault ends here (omitted: lasts to the end of the run).
     sensor : str
         "load" or motor1..motor4.
     """
 
     __pydantic_config__ = _FORBID
     kind: Literal["encoder_freeze"]
-    start: float
     sensor: str
-    end: float | None = None
 
     def __post_init__(self) -> None:
-        _check_window(self.start, self.end)
+        super().__post_init__()
         if self.sensor not in SENSOR_NAMES:
             raise ValueError(
                 f"faults[].sensor must be one of {', '.join(SENSOR_NAMES)}, got {self.sensor!r}"
@@ -167,22 +159,17 @@ class FaultSchedule:
     def __bool__(self) -> bool:
         return bool(self._faults)
 
-    @staticmethod
-    def _active(fault: FaultSpec, time: float) -> bool:
-        end = math.inf if fault.end is None else fault.end
-        return fault.start <= time < end
-
     def load_torque(self, time: float) -> float:
         """Sum of active external load torques, N·m."""
         return sum(
-            f.torque for f in self._faults if isinstance(f, LoadTorqueFault) and self._active(f, time)
+            f.torque for f in self._faults if isinstance(f, LoadTorqueFault) and f.active(time)
         )
 
     def actuate(self, time: float, motor_torque: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         """Torques that reach the plant: the command after drive faults (a copy if changed)."""
         out = motor_torque
         for f in self._faults:
-            if isinstance(f, (MotorLossFault, MotorGainFault)) and self._active(f, time):
+            if isinstance(f, (MotorLossFault, MotorGainFault)) and f.active(time):
                 if out is motor_torque:
                     out = motor_torque.copy()
                 out[MOTOR_NAMES.index(f.motor)] *= 0.0 if isinstance(f, MotorLossFault) else f.gain
@@ -194,7 +181,7 @@ class FaultSchedule:
         frozen = [
             f.sensor
             for f in self._faults
-            if isinstance(f, EncoderFreezeFault) and self._active(f, measurement.time)
+            if isinstance(f, EncoderFreezeFault) and f.active(measurement.time)
         ]
         if not frozen or self._frozen is None:
             self._frozen = measurement
