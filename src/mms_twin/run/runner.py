@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import shlex
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -162,7 +161,9 @@ def run_scenario(
             "trace": "trace.parquet" if scenario.outputs.trace else None,
             "recording": "recording.rrd" if scenario.outputs.recording else None,
         },
-        "command": command or "mms-twin run " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        # how to regenerate this run: the given command line, else re-run the resolved scenario
+        "command": command or f"mms-twin run {shlex.quote(str(out_dir / 'summary.json'))} "
+        f"--out {shlex.quote(str(out_dir))}",
         "versions": versions(),
         "scenario": scenario.resolved(),
     }
