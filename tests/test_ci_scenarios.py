@@ -3,6 +3,9 @@ on its plant and must keep |e(t)| < ρ_env(t) at every tick, and meet its ``[che
 
 from __future__ import annotations
 
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -37,6 +40,11 @@ def test_ci_scenario_stays_inside_its_envelope(path, tmp_path):
     for key, check in s["bound_checks"].items():
         assert check["ok"], f"{path.name}: {key} = {check['value']:.3e} exceeds {check['bound']:.3e}"
     assert outcome.exit_code == 0
+    rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
+    if rerun and scenario.outputs.recording:
+        proc = subprocess.run([rerun, "rrd", "verify", str(tmp_path / "recording.rrd")],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
 
 
 @pytest.mark.slow
