@@ -1,0 +1,42 @@
+"""compare(): local processes and a Dask cluster give the same runs for the same seeds."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mms_twin.run.compare import compare
+from mms_twin.run.scenario import parse_scenario
+
+TINY = {
+    "name": "tiny",
+    "duration": 0.3,
+    "seed": 5,
+    "plant": {"kind": "lumped", "sensors": {"motor_noise_std": 2e-4, "load_noise_std": 5e-5}},
+    "reference": {"kind": "sine", "amplitude": 0.2, "frequency": 1.0},
+    "outputs": {"recording": False},
+}
+
+
+def test_local_processes_and_in_process_runs_agree(tmp_path):
+    scenario = parse_scenario(TINY)
+    a = compare(scenario, ["pid", "proposed"], out_dir=tmp_path / "a", jobs=1, log=lambda _: None)
+    b = compare(scenario, ["pid", "proposed"], out_dir=tmp_path / "b", jobs=2, log=lambda _: None)
+    for name in ("pid", "proposed"):
+        assert a[name]["metrics"] == b[name]["metrics"]
+        assert a[name]["seed"] == 5
+
+
+def test_a_dask_cluster_runs_the_same_comparison(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    scenario = parse_scenario(TINY)
+    local = compare(scenario, ["pid", "proposed"], out_dir=tmp_path / "local", jobs=1, log=lambda _: None)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  dashboard_address=":0") as cluster:
+        remote = compare(scenario, ["pid", "proposed"], out_dir=tmp_path / "dask",
+                         scheduler=cluster.scheduler_address, log=lambda _: None)
+    for name in ("pid", "proposed"):
+        assert remote[name]["metrics"] == local[name]["metrics"], name
+    written = json.loads((tmp_path / "dask" / "comparison.json").read_text())
+    assert list(written) == ["pid", "proposed"]
