@@ -99,3 +99,15 @@ def test_chunks_cover_every_row_exactly_once():
     run_loop(MockPlant(), MockController(), _signals(2500), rng=np.random.default_rng(0),
              on_chunk=lambda trace, a, b: spans.append((a, b)), chunk_ticks=1000)
     assert spans == [(0, 1000), (1000, 2000), (2000, 2500)]
+
+
+def test_ctrl_c_stops_the_loop_and_keeps_what_was_recorded():
+    class InterruptedPlant(MockPlant):
+        def step(self, motor_torque, *, extra_load_torque=0.0):
+            if len(self.calls) == 20:
+                raise KeyboardInterrupt
+            return super().step(motor_torque, extra_load_torque=extra_load_torque)
+
+    result = run_loop(InterruptedPlant(), MockController(), _signals(100), rng=np.random.default_rng(0))
+    assert result.termination is Termination.INTERRUPTED
+    assert result.ticks == 20 and "interrupted at t = 0.0200 s" in result.message

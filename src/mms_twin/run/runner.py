@@ -3,7 +3,8 @@
 :func:`run_scenario` is what ``mms-twin run`` calls. It writes ``summary.json``,
 ``trace.parquet`` and ``recording.rrd`` into the output directory (DESIGN.md contract), keeps
 what was recorded when the plant diverges, and returns a :class:`RunOutcome` whose ``exit_code``
-follows the CLI contract (0 ok, 1 envelope violated under ``check``, 3 diverged).
+follows the CLI contract (0 ok, 1 envelope violated under ``check``, 3 diverged; 130 when
+stopped by Ctrl-C, with the rows recorded until then written as for a divergence).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from mms_twin.run.progress import Progress
 from mms_twin.run.scenario import Scenario
 
 EXIT_OK, EXIT_ENVELOPE, EXIT_INVALID, EXIT_DIVERGED = 0, 1, 2, 3
+EXIT_INTERRUPTED = 130  # the shell's convention for a run stopped by Ctrl-C (SIGINT)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,6 +176,8 @@ def run_scenario(
 
     if result.termination is Termination.DIVERGED:
         code = EXIT_DIVERGED
+    elif result.termination is Termination.INTERRUPTED:
+        code = EXIT_INTERRUPTED
     elif check and not checks_ok:
         code = EXIT_ENVELOPE
     else:
