@@ -242,3 +242,89 @@ def test_streaming_to_a_server_also_saves_the_file(tmp_path):
     assert sink.stream_error is None
     _, batches = temporal_batches(path, "/error")
     assert sum(rb.num_rows for rb in batches) == 200
+
+
+# -- the blueprint the viewer opens with (what it looks like: docs/img/rerun_viewer.png) ---------
+
+
+def components_by_entity(chunks):
+    """{entity path: {component column: its first row}} of the given chunks."""
+    out = {}
+    for chunk in chunks:
+        rb = chunk.to_record_batch()
+        fields = out.setdefault(chunk.entity_path, {})
+        fields.update({n: rb.column(n).to_pylist()[0] for n in rb.schema.names if ":" in n})
+    return out
+
+
+def blueprint_components(path):
+    """Components of the recording's default blueprint, by entity (``/view/<id>``, ``/time_panel``...)."""
+    reader = RrdReader(str(path))
+    (entry,) = reader.blueprints()
+    return components_by_entity(reader.store(store=entry).stream())
+
+
+def static_components(path):
+    """Static components of the recording (series styles, meshes), by entity."""
+    return components_by_entity(c for c in RrdReader(str(path)).store().stream() if c.is_static)
+
+
+def views_by_origin(blueprint):
+    return {
+        f["ViewBlueprint:space_origin"][0]: (entity, f["ViewBlueprint:class_identifier"][0])
+        for entity, f in blueprint.items()
+        if "ViewBlueprint:space_origin" in f
+    }
+
+
+def test_blueprint_has_a_view_for_every_signal_and_the_3d_train(recording):
+    views = views_by_origin(blueprint_components(recording[0]))
+    expected = {"/load", "/error", "/backlash", "/ctrl", *(f"/torque/motor{i}" for i in range(1, 5))}
+    assert {o for o, (_, kind) in views.items() if kind == "TimeSeries"} == expected
+    assert views["/world"][1] == "3D"
+
+
+def test_error_and_backlash_axes_are_scaled_to_alpha(recording):
+    path, _ = recording
+    blueprint = blueprint_components(path)
+    views = views_by_origin(blueprint)
+    ranges = {o: blueprint[f"{views[o][0]}/ScalarAxis"]["ScalarAxis:range"][0] for o in ("/error", "/backlash")}
+    assert all(np.isclose(lo, -hi) for lo, hi in ranges.values())  # centred on zero
+    # the ±alpha lines fill most of the backlash axis; the error axis is a few alpha, not rho0
+    assert ALPHA < ranges["/backlash"][1] <= 2 * ALPHA
+    assert ALPHA < ranges["/error"][1] <= 5 * ALPHA
+
+
+def test_series_colours_show_on_the_dark_viewer_background(recording):
+    colors = [c for c in (f.get("SeriesLines:colors") for f in static_components(recording[0]).values()) if c]
+    assert colors, "series must carry explicit colours"
+    for packed in (v for c in colors for v in c):
+        r, g, b = (packed >> 24) & 255, (packed >> 16) & 255, (packed >> 8) & 255
+        assert max(r, g, b) >= 100, f"colour {(r, g, b)} is near black"
+
+
+def test_wesn_norms_are_told_apart_by_colour(recording):
+    static = static_components(recording[0])
+    colors = [static[f"/ctrl/{s}"]["SeriesLines:colors"] for s in ("wesn_m_norm", "wesn_i_norm")]
+    assert colors[0] != colors[1]
+
+
+def test_a_file_opens_playing_and_a_live_stream_follows(recording, tmp_path):
+    import socket
+
+    time_panel = blueprint_components(recording[0])["/time_panel"]
+    assert time_panel["TimePanelBlueprint:timeline"] == ["sim_time"]
+    assert time_panel["TimePanelBlueprint:play_state"] == [rr.blueprint.components.PlayState.Playing.value]
+    assert time_panel["TimePanelBlueprint:loop_mode"] == [rr.blueprint.components.LoopMode.All.value]
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = rr.RecordingStream("mms-twin-test-server")
+    url = server.serve_grpc(grpc_port=port)
+    sink = RerunSink(recording_path=tmp_path / "live.rrd", connect_url=url, backlash_half_width=ALPHA)
+    sink.send_chunk(synthetic_trace(20))
+    path = sink.close()
+    server.disconnect()
+    live_panel = blueprint_components(path)["/time_panel"]
+    assert live_panel["TimePanelBlueprint:play_state"] == [rr.blueprint.components.PlayState.Following.value]

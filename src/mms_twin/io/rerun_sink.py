@@ -48,10 +48,26 @@ JOINT_NAMES: tuple[str, ...] = (LOAD_NAME, *MOTOR_NAMES)
 
 # Motor colours shared by every per-motor plot and the 3D pinions (tab10-like, RGB).
 MOTOR_COLORS: tuple[tuple[int, int, int], ...] = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40))
-LOAD_COLOR = (150, 150, 160)
-REFERENCE_COLOR = (0, 0, 0)
-ENVELOPE_COLOR = (160, 160, 160)
-ALPHA_COLOR = (120, 120, 120)
+MOTOR_COLOR_NAMES = ("blue", "orange", "green", "red")
+LOAD_COLOR = (150, 150, 160)  # the load gear in 3D when the model keeps MuJoCo's default grey
+# Plot colours are chosen for the viewer's dark background (a black reference was invisible).
+LOAD_ANGLE_COLOR = (255, 190, 60)
+REFERENCE_COLOR = (235, 235, 235)
+ERROR_COLOR = (240, 80, 80)
+ENVELOPE_COLOR = (150, 150, 150)
+ALPHA_COLOR = (150, 150, 150)
+WESN_COLORS: tuple[tuple[int, int, int], ...] = ((190, 120, 255), (90, 200, 220), (240, 130, 190), (200, 200, 90))
+
+ERROR_AXIS_ALPHAS = 3.0
+"""The error view spans ±3·alpha: the spec scale (error within alpha), so the steady error and
+the settled envelope are readable; the initial envelope (rho0, tens of alpha) is cut off."""
+BACKLASH_AXIS_ALPHAS = 1.5
+"""The backlash view spans ±1.5·alpha: z_i rests on ±alpha and mesh compliance adds ~20 %."""
+
+
+def _pale(color: tuple[int, int, int]) -> tuple[int, int, int]:
+    """Half way to white: a motor's bias line, told apart from its torque on a dark background."""
+    return tuple((c + 255) // 2 for c in color)  # type: ignore[return-value]
 
 
 def wesn_signal_columns(columns: Sequence[str]) -> tuple[str, ...]:
@@ -291,21 +307,23 @@ class RerunSink:
         rec = self._rec
         rec.log("load/angle", rr.SeriesLines(
             names=["load angle", "reference", "reference + envelope", "reference - envelope"],
-            colors=[LOAD_COLOR, REFERENCE_COLOR, ENVELOPE_COLOR, ENVELOPE_COLOR], widths=[2, 1, 1, 1],
+            colors=[LOAD_ANGLE_COLOR, REFERENCE_COLOR, ENVELOPE_COLOR, ENVELOPE_COLOR], widths=[2, 1, 1, 1],
         ), static=True)  # fmt: skip
         rec.log("error", rr.SeriesLines(
             names=["error", "+envelope", "-envelope"],
-            colors=[(200, 30, 30), ENVELOPE_COLOR, ENVELOPE_COLOR], widths=[2, 1, 1],
+            colors=[ERROR_COLOR, ENVELOPE_COLOR, ENVELOPE_COLOR], widths=[2, 1, 1],
         ), static=True)  # fmt: skip
         for i, color in enumerate(MOTOR_COLORS, start=1):
             rec.log(f"torque/motor{i}", rr.SeriesLines(
                 names=[f"motor{i} torque", f"motor{i} bias"],
-                colors=[color, tuple(c // 2 for c in color)], widths=[2, 1],
+                colors=[color, _pale(color)], widths=[2, 1.5],
             ), static=True)  # fmt: skip
         rec.log("backlash", rr.SeriesLines(
             names=[*(f"z{i}" for i in range(1, 5)), "+alpha", "-alpha"],
             colors=[*MOTOR_COLORS, ALPHA_COLOR, ALPHA_COLOR], widths=[2, 2, 2, 2, 1, 1],
         ), static=True)  # fmt: skip
+        for k, column in enumerate(wesn_signal_columns(self._columns)):
+            self._style_once(self._ctrl_entity(column), column[len(CTRL_PREFIX) :], WESN_COLORS[k % len(WESN_COLORS)])
         if self._model is not None:
             rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
             palette = {LOAD_NAME: LOAD_COLOR, **dict(zip(MOTOR_NAMES, MOTOR_COLORS))}
@@ -320,42 +338,93 @@ class RerunSink:
                 ), static=True)  # fmt: skip
 
     def blueprint(self, columns: Sequence[str]) -> Any:
-        """The layout the viewer opens with: signals on the left, the gear train on the right."""
+        """The layout the viewer opens with (checked by screenshot, docs/img/rerun_viewer.png).
+
+        Left: load angle vs reference ± envelope, error ± envelope, the four motor torques with
+        their bias parts (2 × 2). Right: the gear train in 3D, the backlash angles z_i ± alpha,
+        the WESN weight norms. The error and backlash axes are fixed to multiples of alpha
+        (``ERROR_AXIS_ALPHAS``, ``BACKLASH_AXIS_ALPHAS``; automatic when alpha = 0); the others
+        fit their data. The time panel is collapsed to its play bar on ``sim_time``: a file opens
+        playing in a loop from the start (so the gears turn at once), a live stream follows the
+        newest data.
+        """
         import rerun.blueprint as rrb
 
-        plots: list[Any] = [
-            rrb.TimeSeriesView(origin="/load", name="load angle, reference ± envelope (rad)"),
-            rrb.TimeSeriesView(origin="/error", name="tracking error ± envelope (rad)"),
-            rrb.Grid(
-                *(rrb.TimeSeriesView(origin=f"/torque/motor{i}", name=f"motor{i} torque & bias (N·m, motor side)")
-                  for i in range(1, 5)),
-                grid_columns=2,
-            ),  # fmt: skip
-            rrb.TimeSeriesView(origin="/backlash", name="backlash z_i ± alpha (rad, load side)"),
-        ]
+        def y_axis(half_width: float) -> Any:
+            return rrb.ScalarAxis(range=(-half_width, half_width)) if half_width > 0 else None
+
+        # Legends go where these signals leave room: the sine starts rising (empty lower left),
+        # the torque and WESN transients are at the start (empty upper right).
+        load = rrb.TimeSeriesView(origin="/load", name="load angle, reference ± envelope (rad)",
+                                  plot_legend=rrb.Corner2D.LeftBottom)  # fmt: skip
+        error = rrb.TimeSeriesView(origin="/error", name="tracking error ± envelope (rad)",
+                                   axis_y=y_axis(ERROR_AXIS_ALPHAS * self._alpha))  # fmt: skip
+        torques = rrb.Grid(
+            *(rrb.TimeSeriesView(origin=f"/torque/motor{i}", name=f"motor{i} torque & bias (N·m, motor side)",
+                                 plot_legend=rrb.Corner2D.RightTop)
+              for i in range(1, 5)),
+            grid_columns=2,
+        )  # fmt: skip
+        # Six series would hide the plot behind their legend; the title names the colours instead.
+        backlash = rrb.TimeSeriesView(
+            origin="/backlash",
+            name=f"backlash z1..z4 ({', '.join(MOTOR_COLOR_NAMES)}) ± alpha (rad, load side)",
+            axis_y=y_axis(BACKLASH_AXIS_ALPHAS * self._alpha),
+            plot_legend=rrb.PlotLegend(visible=False),
+        )
+        left = rrb.Vertical(load, error, torques, row_shares=[2, 2, 4])
+        right: list[Any] = []
+        if self._model is not None:
+            right.append(rrb.Spatial3DView(origin="/world", name="gear train", eye_controls=self._eye()))
+        right.append(backlash)
         wesn = wesn_signal_columns(columns)
         if wesn:
-            paths = [f"/ctrl/{_entity_part(c[len(CTRL_PREFIX):])}" for c in wesn]
-            plots.append(rrb.TimeSeriesView(origin="/ctrl", contents=paths, name="WESN weight norms"))
-        left = rrb.Vertical(*plots, row_shares=[2, 2, 3, 2] + ([2] if wesn else []))
-        if self._model is None:
-            return rrb.Blueprint(left, *self._panels())
-        view3d = rrb.Spatial3DView(origin="/world", name="gear train")
-        return rrb.Blueprint(rrb.Horizontal(left, view3d, column_shares=[3, 2]), *self._panels())
+            paths = [f"/{self._ctrl_entity(c)}" for c in wesn]
+            right.append(rrb.TimeSeriesView(origin="/ctrl", contents=paths, name="WESN weight norms",
+                                            plot_legend=rrb.Corner2D.RightTop))  # fmt: skip
+        shares = ([4] if self._model is not None else []) + [2] + ([2] if wesn else [])
+        layout = rrb.Horizontal(left, rrb.Vertical(*right, row_shares=shares), column_shares=[3, 2])
+        live = any(not isinstance(sink, self._rr.FileSink) for sink in self._sinks)
+        return rrb.Blueprint(layout, *self._panels(live=live))
 
-    @staticmethod
-    def _panels() -> tuple[Any, ...]:
+    def _eye(self) -> Any:
+        """Initial camera: above and in front of the model's centre, far enough for its extent
+        (MuJoCo's ``stat.center``/``stat.extent``), looking down ~45° so every pinion shows."""
         import rerun.blueprint as rrb
 
-        # Room for the plots; keep the time panel, the run is meant to be played back.
-        return (rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
+        center = np.asarray(self._model.stat.center, dtype=np.float64)
+        extent = float(self._model.stat.extent)
+        direction = np.array([0.45, -0.75, 0.85])
+        position = center + 1.55 * extent * direction / np.linalg.norm(direction)
+        return rrb.EyeControls3D(position=position, look_target=center, eye_up=(0.0, 0.0, 1.0))
+
+    @staticmethod
+    def _ctrl_entity(column: str) -> str:
+        """Entity of a ``ctrl.<name>`` column (no leading '/')."""
+        return f"ctrl/{_entity_part(column[len(CTRL_PREFIX):])}"
+
+    def _panels(self, *, live: bool) -> tuple[Any, ...]:
+        import rerun.blueprint as rrb
+
+        # Room for the plots: side panels closed, the time panel down to its play bar.
+        playback = (
+            {"play_state": rrb.components.PlayState.Following}
+            if live
+            else {"play_state": rrb.components.PlayState.Playing, "loop_mode": rrb.components.LoopMode.All}
+        )
+        return (
+            rrb.BlueprintPanel(state="collapsed"),
+            rrb.SelectionPanel(state="collapsed"),
+            rrb.TimePanel(state="collapsed", timeline=TIMELINE, **playback),
+        )
 
     # -- per chunk ------------------------------------------------------------------------------
 
-    def _style_once(self, entity: str, name: str) -> None:
+    def _style_once(self, entity: str, name: str, color: tuple[int, int, int] | None = None) -> None:
         if entity not in self._styled:
             self._styled.add(entity)
-            self._rec.log(entity, self._rr.SeriesLines(names=[name]), static=True)
+            colors = None if color is None else [color]
+            self._rec.log(entity, self._rr.SeriesLines(names=[name], colors=colors), static=True)
 
     def _scalars_column(self, values: npt.NDArray[np.float64]) -> Any:
         """``Scalars`` column of ``values`` (rows,) or (rows, series): one batch of ``series``
@@ -417,9 +486,8 @@ class RerunSink:
                 send(f"state/{name}", cols[name])
         for name, values in cols.items():
             if name.startswith(CTRL_PREFIX):
-                signal = name[len(CTRL_PREFIX) :]
-                entity = f"ctrl/{_entity_part(signal)}"
-                self._style_once(entity, signal)
+                entity = self._ctrl_entity(name)
+                self._style_once(entity, name[len(CTRL_PREFIX) :])
                 send(entity, values)
 
         if self._model is not None:
