@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from mms_twin.control.bias_torque import (
     PAIR_SIGNS,
@@ -110,6 +111,67 @@ def test_lost_contact_turns_the_bias_on_but_a_crossing_after_switch_off_does_not
     assert not law.active
 
 
+def _switches_and_beta(law, demand, z):
+    """Feed a demand sequence (one value per tick); return the activity and β per tick."""
+    active = np.zeros(len(demand), bool)
+    beta = np.zeros(len(demand))
+    for k, d in enumerate(demand):
+        law.update(k * T, z, float(d))
+        active[k], beta[k] = law.active, law.beta
+    return active, beta
+
+
+def test_nominal_gap_is_left_as_tuned():
+    # The defaults are tuned at alpha ~ 1 mrad: there the gap scaling must change nothing,
+    # tick for tick, against a law whose crossing speed never binds.
+    rng = np.random.default_rng(3)
+    law = _law()
+    unbound = _law(crossing_speed=1e9)
+    assert law.gap_factor == 1.0
+    for k in range(4000):
+        z = rng.uniform(-2 * ALPHA, 2 * ALPHA, 4)
+        demand = 1.5 * math.sin(0.004 * k) + rng.uniform(-0.2, 0.2)
+        w = law.update(k * T, z, demand)
+        np.testing.assert_array_equal(w, unbound.update(k * T, z, demand))
+        assert law.beta == unbound.beta
+
+
+def test_wide_gap_ramp_crosses_the_free_play_at_the_crossing_speed():
+    p = AdaptiveBiasParams()
+    z = np.zeros(4)
+    ticks = {}
+    for alpha in (ALPHA, 4 * ALPHA):
+        law = AdaptiveBiasTorque(p, backlash_half_width=alpha, mesh_stiffness=1e6, period=T)
+        _, beta = _switches_and_beta(law, np.zeros(200), z)
+        ticks[alpha] = int(np.argmax(beta >= 1.0)) + 1  # ticks from switch-on to beta = 1
+    assert ticks[ALPHA] * T == pytest.approx(p.ramp_time, abs=T)
+    crossing_speed = 2 * 4 * ALPHA / (ticks[4 * ALPHA] * T)  # released pair: 2*alpha per ramp
+    assert crossing_speed == pytest.approx(p.crossing_speed, rel=0.05)
+
+
+def test_wide_gap_holds_the_bias_longer_and_switches_off_later():
+    p = AdaptiveBiasParams()
+    z = np.zeros(4)
+    nominal = _law()
+    wide = AdaptiveBiasTorque(p, backlash_half_width=4 * ALPHA, mesh_stiffness=1e6, period=T)
+    g = wide.gap_factor
+    assert g > 2
+    # on at t = 0, then a demand of 1.5 T_off: the nominal law lets go after its dwell, the
+    # wide one stays on (its T_off is sqrt(g) ~ 1.9 times higher)
+    demand = np.r_[np.zeros(1), np.full(500, 1.5 * p.torque_off)]
+    act_nom, _ = _switches_and_beta(nominal, demand, z)
+    act_wide, _ = _switches_and_beta(wide, demand, z)
+    assert act_nom[0] and not act_nom[-1]
+    assert np.argmin(act_nom) * T == pytest.approx(p.min_dwell, abs=T)
+    assert act_wide.all()
+    # a demand above sqrt(g) T_off does switch it off, but not within g times the dwell
+    wide.reset()
+    demand = np.r_[np.zeros(1), np.full(500, 2.5 * p.torque_off)]
+    act_wide, _ = _switches_and_beta(wide, demand, z)
+    assert not act_wide[-1]
+    assert np.argmin(act_wide) * T == pytest.approx(g * p.min_dwell, abs=T)
+
+
 def test_constant_bias_is_opposed_constant_and_always_on():
     law = ConstantBiasTorque(ConstantBiasParams(torque=0.4))
     w = law.update(0.0, np.zeros(4), 3.0)
@@ -123,3 +185,6 @@ def test_invalid_thresholds_are_rejected():
     with pytest.raises(ValueError) as err:
         AdaptiveBiasParams(torque_on=0.5, torque_off=0.5)
     assert str(err.value) == "bias.torque_off must be > bias.torque_on (0.5), got 0.5"
+    with pytest.raises(ValueError) as err:
+        AdaptiveBiasParams(crossing_speed=0.0)
+    assert str(err.value) == "bias.crossing_speed must be > 0, got 0.0"

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 from _control_plant import ReducedPlant, ReducedPlantSpec, run_closed_loop
 
-from mms_twin.control.bias_torque import AdaptiveBiasTorque, ConstantBiasTorque
+from mms_twin.control.bias_torque import (
+    AdaptiveBiasParams,
+    AdaptiveBiasTorque,
+    ConstantBiasTorque,
+)
 from mms_twin.control.dsc import (
     SIGNAL_NAMES,
     DSCCHDConstantBiasParams,
@@ -116,6 +121,28 @@ def test_low_passed_flank_choice_stops_rattle_on_a_stiff_mesh():
         late = run.window(1.0)
         rough[tf] = np.std(np.diff(run.motor_torque[late, 0]))
     assert rough[0.03] < 0.5 * rough[0.0]
+
+
+def test_switching_bias_does_not_cycle_on_a_wide_gap():
+    # 4x the nominal free play, load friction as in scenarios/wide_backlash.toml: with the
+    # nominal ramp, dwell and thresholds (crossing speed never binding) the bias toggles on and
+    # off by itself and the motors bang across the gap; the gap-scaled defaults do not.
+    spec = dataclasses.replace(STIFF, backlash_half_width=4e-3, load_coulomb=0.8,
+                               load_static=1.2, load_viscous=0.5)
+    runs = {}
+    for speed in (AdaptiveBiasParams().crossing_speed, 1e9):
+        params = ProposedParams(bias=AdaptiveBiasParams(crossing_speed=speed))
+        runs[speed] = run_closed_loop(_make("proposed", params, spec=spec), ReducedPlant(spec), 4.0)
+    scaled, nominal = runs.values()
+    late = scaled.window(1.0)
+    both = (scaled, nominal)
+    switches = [np.count_nonzero(np.diff(r.signals["bias_active"][late])) for r in both]
+    peak = [np.max(np.abs(r.error[late])) for r in both]
+    rough = [np.std(np.diff(r.motor_torque[late, 0])) for r in both]
+    assert switches[0] < 0.5 * switches[1]
+    assert peak[0] < 0.5 * peak[1]
+    assert rough[0] < 0.3 * rough[1]
+    assert np.all(np.abs(scaled.bias_torque.sum(axis=1)) < 1e-12)
 
 
 def test_same_seed_same_run_other_seed_other_run_and_reset_restarts():

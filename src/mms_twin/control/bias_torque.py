@@ -21,6 +21,21 @@ within ``min_dwell`` of the last one. T* here is the DSC's low-passed demand (th
 picks the flank in α2), so velocity ripple does not toggle it. β follows the target at a rate of
 1/``ramp_time`` (ramp_time = 0: a jump), so ω starts and stops without a torque step.
 
+Gap scaling [ours]: β also ramps the flank offset α·(1 − β) of the DSC's α2, so at every switch
+the released pair crosses the free play 2α in one ramp, at 2α/ramp_time. The defaults are tuned
+for the nominal α ≈ 1 mrad; on a wider gap the same ramp is a faster crossing whose feed-forward
+reaches all four motors, and the switching's own demand transients re-trigger it (a
+self-sustained on/off cycle, docs/method.md §5). With the crossing time t_c = 2α/v_c
+(v_c = ``crossing_speed``) and g = max(1, t_c/ramp_time)::
+
+    ramp = g·ramp_time,   dwell = g·min_dwell,   T_on, T_off → √g·T_on, √g·T_off
+
+g = 1 (the tuned law, unchanged) while the nominal ramp covers 2α at <= v_c. √g is measured, not
+derived: on the twin at g = 4, thresholds left at ×1 still cycle and ×g (T_off = 2.4 N·m, more
+than the 4·T̂_b the initial preload holds on both flanks) is worse again; with ×√g the steady max
+error (mean of 6 seeds) stays 0.38–0.45 mrad over 4–12 mrad of free play (docs/method.md §5,
+deviation 5).
+
 Funnel: ρ_b restarts at switch-on, ρ_b(t − t_on) of :mod:`mms_twin.control.ppf`; η_i = e_b,i/ρ_b and
 ξ_i = ξ(η_i) (Han & Lee 2013a), clipped just inside the funnel so the law stays finite.
 
@@ -64,16 +79,23 @@ class AdaptiveBiasParams:
     ----------
     torque_on : float
         T_on, N·m, load side, > 0: the bias turns on when the demanded total mesh torque |T*|
-        falls below it.
+        falls below it (×√g on a wide gap, see crossing_speed).
     torque_off : float
-        T_off, N·m, > torque_on: the bias turns off when |T*| rises above it (hysteresis).
+        T_off, N·m, > torque_on: the bias turns off when |T*| rises above it (hysteresis; ×√g
+        on a wide gap).
     band_fraction : float
         f in [0, 1]: a motor that had reached the driving flank and is back at |z_i| < f·α has
         lost contact; that turns the bias on while |T*| < T_off (0 disables this trigger).
     min_dwell : float
-        s, >= 0: no switch within this time of the previous one.
+        s, >= 0: no switch within this time of the previous one (×g on a wide gap).
     ramp_time : float
-        s, >= 0: β goes 0 → 1 (and back) at rate 1/ramp_time; 0 switches at once.
+        s, >= 0: β goes 0 → 1 (and back) at rate 1/ramp_time; 0 switches at once (and turns the
+        gap scaling off).
+    crossing_speed : float
+        v_c, rad/s, load side, > 0: fastest crossing of the free play 2α the β ramp may command.
+        When 2α/v_c > ramp_time, ramp_time and min_dwell are stretched by g = 2α/(v_c·ramp_time)
+        and T_on, T_off raised by √g (module notes). The default 0.45 leaves the nominal
+        α ≈ 1 mrad as tuned (2 mrad in 5 ms is 0.4 rad/s): g > 1 from α = 1.125 mrad on.
     initial_preload : float
         T̂_b(0), N·m per motor, load side, >= 0.
     max_preload : float
@@ -96,6 +118,7 @@ class AdaptiveBiasParams:
     band_fraction: float = 0.5
     min_dwell: float = 0.02
     ramp_time: float = 5.0e-3
+    crossing_speed: float = 0.45
     initial_preload: float = 0.3
     max_preload: float = 3.0
     gain: float = 0.3
@@ -112,6 +135,8 @@ class AdaptiveBiasParams:
             )
         if not 0 <= self.band_fraction <= 1:
             raise ValueError(f"bias.band_fraction must be in [0, 1], got {self.band_fraction}")
+        if not self.crossing_speed > 0:
+            raise ValueError(f"bias.crossing_speed must be > 0, got {self.crossing_speed}")
         for name in ("min_dwell", "ramp_time", "initial_preload", "gain", "adaptation_rate",
                      "leakage"):
             value = getattr(self, name)
@@ -149,7 +174,8 @@ class AdaptiveBiasTorque:
     After each :meth:`update`, the attributes ``omega`` (ndarray (4,), N·m load side), ``beta``
     (activation in [0, 1]), ``preload`` (T̂_b, N·m), ``funnel_radius`` (ρ_b, rad), ``active``
     (target state) and ``funnel_clipped`` (1.0 if some η had to be clipped into the funnel) hold
-    this tick's values.
+    this tick's values. ``gap_factor`` (g >= 1), ``ramp_time`` and ``min_dwell`` (s),
+    ``torque_on`` and ``torque_off`` (N·m) are the values in use after the gap scaling.
 
     Parameters
     ----------
@@ -181,7 +207,15 @@ class AdaptiveBiasTorque:
         self.rho0 = max(f.rho0, 1.5 * 2.0 * self.alpha / f.delta_lower)
         self.rho_inf = min(f.rho_inf, self.rho0)
         self._band = params.band_fraction * self.alpha
-        self._beta_step = 1.0 if params.ramp_time <= 0 else self.period / params.ramp_time
+        # Gap scaling (module notes): g = 1 while the nominal ramp crosses 2α at <= v_c.
+        crossing_time = 2.0 * self.alpha / params.crossing_speed
+        g = max(1.0, crossing_time / params.ramp_time) if params.ramp_time > 0 else 1.0
+        self.gap_factor = g
+        self.ramp_time = g * params.ramp_time
+        self.min_dwell = g * params.min_dwell
+        self.torque_on = math.sqrt(g) * params.torque_on
+        self.torque_off = math.sqrt(g) * params.torque_off
+        self._beta_step = 1.0 if self.ramp_time <= 0 else self.period / self.ramp_time
         self.reset()
 
     def reset(self) -> None:
@@ -198,7 +232,6 @@ class AdaptiveBiasTorque:
         self._seated = [False] * 4
 
     def _switch(self, time: float, z: Sequence[float], demand: float) -> None:
-        p = self.params
         mag = abs(demand)
         flank = 1.0 if demand >= 0.0 else -1.0
         band = self._band
@@ -215,15 +248,15 @@ class AdaptiveBiasTorque:
                 elif self._seated[i] and abs(zi) < band:
                     lost_contact = True
                     self._seated[i] = False
-        if time - self._t_switch < p.min_dwell:
+        if time - self._t_switch < self.min_dwell:
             return
         if self.active:
-            if mag > p.torque_off:
+            if mag > self.torque_off:
                 self.active = False
                 self._t_switch = time
                 self._seated = [False] * 4
             return
-        if mag < p.torque_on or (lost_contact and mag < p.torque_off):
+        if mag < self.torque_on or (lost_contact and mag < self.torque_off):
             self.active = True
             self._t_switch = time
             self._t_on = time
