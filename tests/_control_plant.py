@@ -1,6 +1,6 @@
 """A tiny reduced four-motor plant for the controller tests (never imported by the package).
 
-METHOD.md §1 lumped model, load-referred, semi-implicit Euler in numba, with a hard dead zone,
+docs/method.md §1 lumped model, load-referred, semi-implicit Euler in numba, with a hard dead zone,
 tanh-regularised Coulomb + Stribeck + viscous friction on every axis and quantised encoders
 (velocity = count difference over one control period), so controller tests do not depend on
 ``mms_twin.plant``. A soft mesh (k = 2e3..1e4 N·m/rad) keeps it cheap; the twin's ~1e6 also works

@@ -1,4 +1,4 @@
-"""Bias torque (METHOD.md §5): zero sum, zero when off, hysteresis, preload sign, adaptation."""
+"""Bias torque (docs/method.md §5): zero sum, zero when off, hysteresis, preload sign, adaptation."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""CHD (METHOD.md §2): derivative accuracy, stability, noise behaviour, interface."""
+"""CHD (docs/method.md §2): derivative accuracy, stability, noise behaviour, interface."""
 
 from __future__ import annotations
 

@@ -1,9 +1,9 @@
-"""The ``mms-twin`` command end to end (DESIGN.md "Contracts other code relies on").
+"""The ``mms-twin`` command end to end (docs/contracts.md).
 
 Runs go through :func:`mms_twin.cli.main` in-process on tiny scenarios (≤ 0.5 s simulated) written
 into tmp_path, plus a few real subprocesses of the console script, among them the README's first
 command exactly as written. Every number checked here is measured from the files a run wrote:
-the metrics are recomputed from ``trace.parquet`` with a few lines of METHOD.md §7 arithmetic,
+the metrics are recomputed from ``trace.parquet`` with a few lines of docs/method.md §7 arithmetic,
 independent of ``io.metrics``.
 """
 
@@ -35,11 +35,11 @@ MOTORS = range(1, 5)
 REQUIRED_COLUMNS = [
     "time", "load_angle", "reference", "error", "envelope",
     *(f"motor{i}_{q}" for i in MOTORS for q in ("angle", "torque", "bias")),
-    *(f"backlash{i}" for i in MOTORS),
+    *(f"z{i}" for i in MOTORS),
 ]
 CONTRACT_METRICS = [
     "rms_error", "max_abs_error", "iae", "envelope_violation_fraction",
-    "bias_energy", "control_energy", "reversal_peak_error",
+    "bias_impulse", "control_energy", "reversal_peak_error",
 ]
 SUBCOMMANDS = [["run"], ["validate"], ["compare"], ["model"], ["model", "check"],
                ["model", "export"], ["model", "identify"], ["bench"]]
@@ -196,13 +196,13 @@ def test_trace_numbers_reproduce_the_summary_metrics(twin_run):
     e = trace["error"]
     torque = np.stack([trace[f"motor{i}_torque"] for i in MOTORS])
     bias = np.stack([trace[f"motor{i}_bias"] for i in MOTORS])
-    # METHOD §7, rectangle rule at the control rate (zero-order hold of the torques)
+    # docs/method.md §7, rectangle rule at the control rate (zero-order hold of the torques)
     assert m["rms_error"] == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-12)
     assert m["max_abs_error"] == pytest.approx(np.max(np.abs(e)), rel=1e-12)
     assert m["iae"] == pytest.approx(np.sum(np.abs(e)) * period, rel=1e-9)
     outside = np.mean(np.abs(e) >= trace["envelope"])
     assert m["envelope_violation_fraction"] == pytest.approx(outside, abs=1e-15)
-    assert m["bias_energy"] == pytest.approx(np.sum(np.abs(bias)) * period, rel=1e-9)
+    assert m["bias_impulse"] == pytest.approx(np.sum(np.abs(bias)) * period, rel=1e-9)
     assert m["control_energy"] == pytest.approx(np.sum(torque**2) * period, rel=1e-9)
     assert s["envelope_ok"] == (m["envelope_violation_fraction"] == 0.0)
     # reversal of dy_d/dt: y_d = A sin(2π f t) turns at t = 1/(4f) = 0.25 s; peak |e| within 0.2 s after

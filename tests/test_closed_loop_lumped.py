@@ -1,4 +1,4 @@
-"""The five controllers, default parameters, on the lumped plant (METHOD.md §1) identified on the
+"""The five controllers, default parameters, on the lumped plant (docs/method.md §1) identified on the
 twin, with the friction and load disturbance of ``scenarios/lumped_sine.toml``: each tracks the
 paper's sine with bounded signals; ``proposed`` stays inside the default envelope."""
 
@@ -86,6 +86,6 @@ def test_proposed_stays_inside_the_envelope_for_the_whole_run(runs):
     assert np.all(np.abs(error) < envelope)
 
 
-def test_switching_bias_uses_far_less_bias_energy_than_constant(runs):
+def test_switching_bias_uses_far_less_bias_impulse_than_constant(runs):
     energy = {n: np.sum(np.abs(runs[n][3])) * T for n in ("proposed", "dsc-chd-cbias")}
     assert 0 < energy["proposed"] < 0.3 * energy["dsc-chd-cbias"]

@@ -1,4 +1,4 @@
-"""The DSC chain (METHOD.md §4) and its variants, closed loop on a tiny reduced plant."""
+"""The DSC chain (docs/method.md §4) and its variants, closed loop on a tiny reduced plant."""
 
 from __future__ import annotations
 

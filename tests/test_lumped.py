@@ -1,4 +1,4 @@
-"""Lumped plant (METHOD.md §1): rigid limit, free play, energy, stability at the twin's stiffness,
+"""Lumped plant (docs/method.md §1): rigid limit, free play, energy, stability at the twin's stiffness,
 friction and disturbances in the compiled loop, limits, timing checks, determinism."""
 
 from __future__ import annotations

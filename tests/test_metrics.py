@@ -1,4 +1,4 @@
-"""Metrics of METHOD.md §7 on synthetic traces with known answers."""
+"""Metrics of docs/method.md §7 on synthetic traces with known answers."""
 
 import numpy as np
 import pytest
@@ -16,7 +16,7 @@ def make_trace(n, **overrides):
     trace["time"] = np.arange(n) * T
     trace["envelope"] = np.full(n, 1.0)
     # motors outside the band unless a test puts them in
-    for name in motor_columns("backlash{i}"):
+    for name in motor_columns("z{i}"):
         trace[name] = np.full(n, 2 * ALPHA)
     trace.update(overrides)
     return trace
@@ -89,8 +89,8 @@ def test_energies_from_known_torques():
     torque = {name: np.full(n, 2.0) for name in motor_columns("motor{i}_torque")}
     m = metrics(make_trace(n, **bias, **torque))
     duration = n * T
-    assert m["bias_energy"] == pytest.approx(4 * 0.5 * duration)
-    assert m["bias_energy_sq"] == pytest.approx(4 * 0.25 * duration)
+    assert m["bias_impulse"] == pytest.approx(4 * 0.5 * duration)
+    assert m["bias_copper_integral"] == pytest.approx(4 * 0.25 * duration)
     assert m["control_energy"] == pytest.approx(4 * 4.0 * duration)
 
 
@@ -100,7 +100,7 @@ def test_band_time_fraction_counts_ticks_with_any_motor_in_band():
     z3[100:350] = 0.5 * ALPHA
     z1 = np.full(n, -5 * ALPHA)
     z1[300:400] = -0.2 * ALPHA  # overlaps motor3 on 300..349
-    m = metrics(make_trace(n, backlash1=z1, backlash3=z3))
+    m = metrics(make_trace(n, z1=z1, z3=z3))
     assert m["band_time_fraction"] == pytest.approx(300 / n)
 
 
@@ -130,7 +130,7 @@ def test_mesh_open_fraction_and_flank_changes_follow_the_mesh_torque():
     for i in range(1, 5):
         base[f"motor{i}_torque"] = np.zeros(n)
         base[f"motor{i}_bias"] = np.zeros(n)
-        base[f"backlash{i}"] = np.full(n, 0.01)
+        base[f"z{i}"] = np.full(n, 0.01)
         base[f"mesh{i}_torque"] = np.ones(n)
     # motor 2: crosses the gap three times (+ → open → − → open → + → − directly)
     mesh2 = np.ones(n)

@@ -1,4 +1,4 @@
-"""PPF and the non-singular error transformation (METHOD.md §5)."""
+"""PPF and the non-singular error transformation (docs/method.md §5)."""
 
 from __future__ import annotations
 

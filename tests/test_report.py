@@ -23,7 +23,7 @@ def synthetic(scale, n=1500, reversing=True):
     tr["error"] = scale * 1e-3 * np.sin(7 * t)
     for i, name in enumerate(motor_columns("motor{i}_torque")):
         tr[name] = np.sin(2 * np.pi * t + i)
-    for name in motor_columns("backlash{i}"):
+    for name in motor_columns("z{i}"):
         tr[name] = 2 * ALPHA * np.sin(2 * np.pi * t)
     return tr
 

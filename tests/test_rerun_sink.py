@@ -127,7 +127,7 @@ def test_backlash_entity_carries_alpha_lines(recording):
     path, trace = recording
     _, batches = temporal_batches(path, "/backlash")
     values = np.concatenate([np.array(rb.column("Scalars:scalars").to_pylist()) for rb in batches])
-    np.testing.assert_array_equal(values[:, 2], trace["backlash3"])
+    np.testing.assert_array_equal(values[:, 2], trace["z3"])
     assert np.all(values[:, 4] == ALPHA) and np.all(values[:, 5] == -ALPHA)
 
 
@@ -314,7 +314,9 @@ def test_a_file_opens_playing_and_a_live_stream_follows(recording, tmp_path):
 
     time_panel = blueprint_components(recording[0])["/time_panel"]
     assert time_panel["TimePanelBlueprint:timeline"] == ["sim_time"]
-    assert time_panel["TimePanelBlueprint:play_state"] == [rr.blueprint.components.PlayState.Playing.value]
+    # rerun-sdk >= 0.45 keeps no play state in the blueprint: the viewer plays a file from the
+    # start by itself, and a blueprint value would override that; the file asks only to loop.
+    assert "TimePanelBlueprint:play_state" not in time_panel
     assert time_panel["TimePanelBlueprint:loop_mode"] == [rr.blueprint.components.LoopMode.All.value]
 
     with socket.socket() as s:
@@ -327,4 +329,5 @@ def test_a_file_opens_playing_and_a_live_stream_follows(recording, tmp_path):
     path = sink.close()
     server.disconnect()
     live_panel = blueprint_components(path)["/time_panel"]
-    assert live_panel["TimePanelBlueprint:play_state"] == [rr.blueprint.components.PlayState.Following.value]
+    # a live stream is followed by the viewer's own default; looping would fight it
+    assert "TimePanelBlueprint:loop_mode" not in live_panel

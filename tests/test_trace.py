@@ -22,7 +22,7 @@ def test_standard_columns_order_and_motor_groups_are_adjacent():
         first = cols.index(names[0])
         # The loop writes each per-motor array with one slice; that needs adjacency.
         assert cols[first : first + 4] == names
-    for name in ("motor3_torque", "motor2_bias", "backlash4", "mesh1_torque", "penetration"):
+    for name in ("motor3_torque", "motor2_bias", "z4", "mesh1_torque", "penetration"):
         assert name in cols
 
 

@@ -1,4 +1,4 @@
-"""The MuJoCo twin and the lumped plant of METHOD.md §1, with the parameters identified on the
+"""The MuJoCo twin and the lumped plant of docs/method.md §1, with the parameters identified on the
 twin, fed the same open-loop torques, give the same load trajectory and the same backlash motion.
 
 Profile: tau_i(t) = A_i·cos(2π·2 Hz·t), A = 2.5·(1.0, 0.9, 1.1, 1.0) N·m (half the rated torque,

@@ -1,4 +1,4 @@
-"""WESN (METHOD.md §3): echo-state reservoir, wavelets, σ-modified online law and its sign."""
+"""WESN (docs/method.md §3): echo-state reservoir, wavelets, σ-modified online law and its sign."""
 
 from __future__ import annotations
 
@@ -104,7 +104,7 @@ def test_stribeck_approximation_error_falls_and_weights_stay_bounded(activation)
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 def test_wrong_sign_of_the_law_diverges():
-    # The sign convention of METHOD §3: with −e instead of e the weights run away.
+    # The sign convention of docs/method.md §3: with −e instead of e the weights run away.
     net = _net(1, learning_rate=20.0, sigma=0.1)
     errors, norms = _regression(net, cycles=2, sign=-1.0)
     assert not np.isfinite(norms[-1]) or norms.max() > 1e3 or np.abs(errors).max() > 10.0

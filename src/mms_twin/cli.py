@@ -1,6 +1,6 @@
 """The ``mms-twin`` command: a thin layer over ``run/``, ``plant/`` and ``io/``.
 
-Exit codes (DESIGN.md): 0 ok; 1 envelope or bound violated under ``--check``; 2 invalid input
+Exit codes (docs/contracts.md): 0 ok; 1 envelope or bound violated under ``--check``; 2 invalid input
 (one line naming the file, the field and what was expected); 3 the simulation diverged; 130 a
 run stopped by Ctrl-C (what was recorded until then is written, marked ``interrupted``).
 """

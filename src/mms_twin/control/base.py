@@ -5,7 +5,7 @@ conventions (see ``docs/method.md``):
 
 * motor-side quantities (``motor_angles``, ``motor_torque``) are what encoders and drives see;
 * load-referred quantities (``theta_i = motor_angle / n``, ``u_i = n * motor_torque``) are what
-  the design model of METHOD.md §1 uses; controllers convert internally with ``DesignModel``.
+  the design model of docs/method.md §1 uses; controllers convert internally with ``DesignModel``.
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ class ControlOutput:
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class DesignModel:
-    """Nominal plant parameters a controller is designed with (METHOD.md §1), load-referred.
+    """Nominal plant parameters a controller is designed with (docs/method.md §1), load-referred.
 
     These come from identification on the twin (``mms-twin model identify``), never from the
     twin's internals at run time.

@@ -23,7 +23,7 @@ DEFAULT_DESIGN = DesignModel(
     backlash_half_width=1.0e-3,
     torque_limit=5.0,
 )
-"""The twin's default numbers (DESIGN.md), load-referred."""
+"""The twin's default numbers (docs/plant.md), load-referred."""
 
 
 def synthetic_inputs(

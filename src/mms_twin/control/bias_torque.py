@@ -1,9 +1,9 @@
-"""Bias torque on opposed motor pairs: the adaptive switching PPF law of METHOD.md §5, and the
+"""Bias torque on opposed motor pairs: the adaptive switching PPF law of docs/method.md §5, and the
 constant bias of the ``dsc-chd-cbias`` baseline.
 
 All torques are load-referred, N·m (u_i = n·τ_i); angles load side, rad.
 
-Equations (METHOD §5; [ours] where marked)
+Equations (docs/method.md §5; [ours] where marked)
 ------------------------------------------
 Opposed pairs s = (+1, +1, −1, −1): motors 1–2 hold the load on one tooth flank, 3–4 on the other.
 
@@ -14,7 +14,7 @@ Engagement error of motor i, with z_i = θ_i − θ_m (measured) and α the back
 δ_b is the mesh deflection the preload itself produces, so e_b,i = 0 is "on its flank with the
 preload transmitted" for any stiffness k (on a 1e6 N·m/rad mesh it is far below an encoder count).
 
-Activation β (hysteresis, [ours] after METHOD): the target turns on when |T*| < T_on, or when a
+Activation β (hysteresis, [ours], docs/method.md §5): the target turns on when |T*| < T_on, or when a
 motor that had reached the driving flank (sign(T*)·z_i ≥ f·α) falls back into the band
 (|z_i| < f·α) while |T*| < T_off; it turns off when |T*| > T_off, and no state change happens
 within ``min_dwell`` of the last one. T* here is the DSC's low-passed demand (the same one that
@@ -47,7 +47,7 @@ Law::
 
 The pair rescaling (ours) makes Σω_i = 0 exactly while keeping each motor's push on its own flank
 (s_i·ω_i ≥ 0): each pair delivers the same total G, split within the pair in proportion to
-what its motors ask for. METHOD's ω_i = β·s_i·(T̂_b − k_b·ξ_i) alone sums to −k_b·Σ s_i·ξ_i ≠ 0.
+what its motors ask for. The plain law ω_i = β·s_i·(T̂_b − k_b·ξ_i) alone sums to −k_b·Σ s_i·ξ_i ≠ 0.
 Off (β = 0) means ω = 0 exactly and T̂_b only leaks.
 
 Constant bias (Zhao & Hu 2005; the ``dsc-chd-cbias`` baseline): ω_i = s_i·T_b, β ≡ 1.
@@ -66,14 +66,14 @@ from pydantic import ConfigDict
 from mms_twin.control.ppf import PPFParams, rho
 
 PAIR_SIGNS: tuple[float, float, float, float] = (1.0, 1.0, -1.0, -1.0)
-"""s_i of METHOD §5: motors 1–2 push +, motors 3–4 push −."""
+"""s_i of docs/method.md §5: motors 1–2 push +, motors 3–4 push −."""
 
 _FUNNEL_MARGIN = 1.0e-3  # η is kept this far inside (−δ, δ̄) so ξ stays finite
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class AdaptiveBiasParams:
-    """Adaptive switching bias torque with prescribed performance (METHOD.md §5).
+    """Adaptive switching bias torque with prescribed performance (docs/method.md §5).
 
     Attributes
     ----------
@@ -169,7 +169,7 @@ class ConstantBiasParams:
 
 
 class AdaptiveBiasTorque:
-    """The adaptive switching PPF bias of METHOD.md §5 (module notes give the law).
+    """The adaptive switching PPF bias of docs/method.md §5 (module notes give the law).
 
     After each :meth:`update`, the attributes ``omega`` (ndarray (4,), N·m load side), ``beta``
     (activation in [0, 1]), ``preload`` (T̂_b, N·m), ``funnel_radius`` (ρ_b, rad), ``active``
@@ -273,7 +273,7 @@ class AdaptiveBiasTorque:
         z : sequence of 4 floats or ndarray, shape (4,)
             Measured z_i = θ_i − θ_m, rad, load side.
         demand : float
-            T*, demanded total mesh torque on the load, N·m (METHOD §4 step 2).
+            T*, demanded total mesh torque on the load, N·m (docs/method.md §4 step 2).
         """
         p = self.params
         self._switch(time, z, demand)

@@ -1,4 +1,4 @@
-"""Continuous hybrid differentiator (CHD), METHOD.md §2, vectorised over channels.
+"""Continuous hybrid differentiator (CHD), docs/method.md §2, vectorised over channels.
 
 Equations
 ---------
@@ -51,12 +51,12 @@ _GAIN_CAP = 1.0e12  # cap on the secant gains at zero error, keeps the update fi
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class CHDParams:
-    """Parameters of the continuous hybrid differentiator (METHOD.md §2).
+    """Parameters of the continuous hybrid differentiator (docs/method.md §2).
 
     Attributes
     ----------
     epsilon : float
-        ε, s, > 0: time scale. Smaller is faster and noisier; METHOD §4 suggests 3–5 ms so
+        ε, s, > 0: time scale. Smaller is faster and noisier; docs/method.md §4 suggests 3–5 ms so
         the differentiator is ≥ 5× faster than the loop it feeds.
     a1 : float
         Linear position gain, > 0 (natural frequency √a1/ε).
@@ -94,7 +94,7 @@ class CHDParams:
 
     @property
     def q(self) -> float:
-        """Velocity exponent q = 2p/(1 + p) (METHOD.md §2)."""
+        """Velocity exponent q = 2p/(1 + p) (docs/method.md §2)."""
         return 2.0 * self.p / (1.0 + self.p)
 
     @property
@@ -132,7 +132,7 @@ def chd_advance(
     n_sub : int
         Sub-steps.
     eps, a1, a2, b1, b2, p, q : float
-        Gains of METHOD.md §2 (see :class:`CHDParams`).
+        Gains of docs/method.md §2 (see :class:`CHDParams`).
 
     Returns
     -------

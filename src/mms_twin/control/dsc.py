@@ -1,15 +1,15 @@
-"""The modified dynamic surface controller of METHOD.md §4, with its bias law of §5.
+"""The modified dynamic surface controller of docs/method.md §4, with its bias law of §5.
 
 One class, :class:`DynamicSurfaceController`, configured by a filter bank (CHD or first-order
 filter) and a bias law (none, constant, adaptive switching) gives the four DSC controllers of
-METHOD §6: ``dsc-fof``, ``dsc-chd``, ``dsc-chd-cbias`` and ``proposed``.
+docs/method.md §6: ``dsc-fof``, ``dsc-chd``, ``dsc-chd-cbias`` and ``proposed``.
 
 Chain (load-referred: θ_i = φ_i/n, u_i = n·τ_i; N·m, rad, rad/s)
 ----------------------------------------------------------------
 States x1 = θ_m, x2 = dθ_m/dt (load encoder), x3 = mean θ_i, x4 = mean dθ_i/dt (motor encoders),
 z_i = θ_i − θ_m. Reference y_d, ẏ_d. Filters F(·) return (value, derivative).
 
-1. e1 = x1 − y_d;  α1 = ẏ_d − k1·e1                                              [METHOD §4.1]
+1. e1 = x1 − y_d;  α1 = ẏ_d − k1·e1                                              [docs/method.md §4.1]
 2. (ᾱ1, dᾱ1) = F1(α1);  e2 = x2 − ᾱ1;  F̂_m = WESN_m(Z_m; e2)                      [§4.2, §3]
    T* = J_m·(dᾱ1 − k2·e2 − e1) + F̂_m
    T*_f = low-pass(T*, τ_s)     (flank choice and bias switching; ours, docs/method.md)
@@ -17,7 +17,7 @@ z_i = θ_i − θ_m. Reference y_d, ẏ_d. Filters F(·) return (value, derivati
    α2 = x1 + T*/(4k) + α·tanh(T*_f/T_s)·(1 − β)                                    [§4.2]
 3. (ᾱ2, dᾱ2) = F2(α2);  e3 = x3 − ᾱ2;  α3 = dᾱ2 − k3·e3 − e2                      [§4.3]
    (−e2 is the backstepping cross term: it cancels the 4k·e2·e3 coupling in
-   V = ½J_m·e1² + ½J_m·e2² + 2k·e3² + 2k·e4²; ours, METHOD's "usual cross term")
+   V = ½J_m·e1² + ½J_m·e2² + 2k·e3² + 2k·e4²; ours, the "usual cross term" of docs/method.md §4)
 4. (ᾱ3, dᾱ3) = F3(α3);  e4 = x4 − ᾱ3;  F̂_i = WESN_i(Z_i; e4)                      [§4.4]
    v = J·(dᾱ3 − k4·e4 − e3) + T̂ + F̂_i
 5. u_i = v + ω_i − k_s·(dθ_i/dt − x4);  τ_i = clip(u_i/n, ±τ_max)                  [§4.5]
@@ -26,7 +26,7 @@ WESN inputs (ours): Z_m = clip((x2, ᾱ1)/v_s, −1, 1), Z_i = clip((x4, ᾱ3)/v
 measured and the desired velocity of the axis the network serves (friction is a function of
 velocity; the desired one adds the direction the controller is about to take).
 
-Mean mesh torque T̂ (ours, see docs/method.md): ``"measured"`` is METHOD's ¼·Σ[k·D_α(z_i) +
+Mean mesh torque T̂ (ours, see docs/method.md): ``"measured"`` is docs/method.md's ¼·Σ[k·D_α(z_i) +
 c·ż_i·1(|z_i| ≥ α)] from measured z_i; ``"demand"`` is T*/4, the torque the load asked for (rigid
 train). On a stiff mesh the measured form multiplies an encoder count by k (1e6 N·m/rad × 1e-5 rad
 = 10 N·m of noise) and its mode (√(k/J) ≈ 4500 rad/s) is far beyond a 1 kHz loop, so ``"auto"``
@@ -86,7 +86,7 @@ class BiasLaw(Protocol):
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class DSCParams:
-    """Parameters shared by every DSC variant (METHOD.md §4).
+    """Parameters shared by every DSC variant (docs/method.md §4).
 
     Attributes
     ----------
@@ -188,7 +188,7 @@ class DSCCHDConstantBiasParams(DSCCHDParams):
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class ProposedParams(DSCCHDParams):
-    """``proposed``: ``dsc-chd`` plus the adaptive switching PPF bias of METHOD.md §5.
+    """``proposed``: ``dsc-chd`` plus the adaptive switching PPF bias of docs/method.md §5.
 
     Attributes
     ----------
@@ -301,7 +301,7 @@ class DynamicSurfaceController:
             self.bias.reset()
 
     def step(self, measurement: Measurement, reference: Reference) -> ControlOutput:
-        """One control tick of METHOD §4 steps 1–5 (module notes).
+        """One control tick of docs/method.md §4 steps 1–5 (module notes).
 
         Parameters
         ----------
@@ -337,7 +337,7 @@ class DynamicSurfaceController:
         x4 = 0.25 * (omega_motor[0] + omega_motor[1] + omega_motor[2] + omega_motor[3])
         z = [th - x1 for th in theta]
 
-        # Step 1 (METHOD §4.1).
+        # Step 1 (docs/method.md §4.1).
         e1 = x1 - reference.angle
         a1 = reference.velocity - p.k1 * e1
         # Step 2 (§4.2): filtered α1, load WESN, demanded mesh torque, bias, α2.

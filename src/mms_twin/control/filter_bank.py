@@ -1,7 +1,7 @@
 """The shared shape of the DSC chain's signal blocks: a bank of (value, derivative) filters.
 
 Each step of the DSC chain passes a virtual control α through a block that returns a smoothed
-value and its time derivative (METHOD.md §4). The CHD (``chd.py``) and the first-order filter
+value and its time derivative (docs/method.md §4). The CHD (``chd.py``) and the first-order filter
 of classical DSC (``fof.py``) are two such blocks; this base class holds what they share — the
 per-channel state, start-up, reset and the vector interface — so that each module holds only
 its own update law (:meth:`FilterBank._advance`).

@@ -6,7 +6,7 @@ Equation
 
     τ·dx/dt + x = v,       derivative estimate  dx/dt = (v − x)/τ
 
-(Swaroop, Hedrick, Yip & Gerdes 2000, the filter of each DSC step; METHOD.md §4 with
+(Swaroop, Hedrick, Yip & Gerdes 2000, the filter of each DSC step; docs/method.md §4 with
 first-order filters for ``dsc-fof``.)
 
 Discretisation (ours: why)
@@ -43,7 +43,7 @@ class FOFParams:
     Attributes
     ----------
     tau : float
-        τ, s, > 0: filter time constant. METHOD §4 suggests ≈ 2 ms (≥ 5× faster than the loop
+        τ, s, > 0: filter time constant. docs/method.md §4 suggests ≈ 2 ms (≥ 5× faster than the loop
         it feeds).
     """
 

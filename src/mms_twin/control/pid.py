@@ -1,6 +1,6 @@
 """The industrial baseline ``pid``: one PID on the load error, the same command to all motors.
 
-Law (METHOD.md §6; load-referred total torque U, N·m)
+Law (docs/method.md §6; load-referred total torque U, N·m)
 ------------------------------------------------------
 ::
 

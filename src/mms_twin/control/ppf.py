@@ -1,4 +1,4 @@
-"""Prescribed performance function and the non-singular error transformation, METHOD.md §5.
+"""Prescribed performance function and the non-singular error transformation, docs/method.md §5.
 
 Equations
 ---------
@@ -32,7 +32,7 @@ from pydantic import ConfigDict
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class PPFParams:
-    """A prescribed performance funnel ρ(t) and its bounds (METHOD.md §5).
+    """A prescribed performance funnel ρ(t) and its bounds (docs/method.md §5).
 
     The defaults are those of the bias engagement funnel (rad): wide enough at switch-on for a
     motor on the far flank of a 1 mrad half-gap, down to a few encoder counts.
@@ -73,7 +73,7 @@ class PPFParams:
 
 
 def rho(t: float, rho0: float, rho_inf: float, decay: float) -> float:
-    """ρ(t) = (ρ0 − ρ∞)·exp(−l·t) + ρ∞ (METHOD.md §5).
+    """ρ(t) = (ρ0 − ρ∞)·exp(−l·t) + ρ∞ (docs/method.md §5).
 
     Parameters
     ----------

@@ -5,7 +5,7 @@ frozen dataclass with ``extra="forbid"``, nested dataclasses for the ``chd``/``f
 ``bias`` sub-tables); :func:`make_controller` builds the controller from it.
 
 =================  ===========================================  ==============================
-name               what (METHOD.md §6)                          parameters
+name               what (docs/method.md §6)                          parameters
 =================  ===========================================  ==============================
 ``pid``            one PID on the load error, anti-windup       :class:`PIDParams`
 ``dsc-fof``        §4 chain, first-order filters, WESN, no bias  :class:`DSCFOFParams`

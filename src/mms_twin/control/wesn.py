@@ -1,4 +1,4 @@
-"""Wavelet echo state network (WESN): online approximator of friction and disturbances, METHOD.md §3.
+"""Wavelet echo state network (WESN): online approximator of friction and disturbances, docs/method.md §3.
 
 Equations
 ---------
@@ -18,7 +18,7 @@ W_in, W and c are drawn once, at construction, from the ``np.random.Generator`` 
 (same seed → same reservoir); W is rescaled to the requested spectral radius, which must be
 below 1 (echo-state property, Jaeger 2001). Only Ŵ adapts.
 
-Online law, σ-modification (Ioannou & Kokotovic 1983), sign convention of METHOD §3 [ours]: F̂ is
+Online law, σ-modification (Ioannou & Kokotovic 1983), sign convention of docs/method.md §3 [ours]: F̂ is
 *added* to the torque command to cancel a resisting torque, and e is the surface error of the
 step the network serves (e > 0: the axis runs ahead, so F̂ was too large)::
 
@@ -134,7 +134,7 @@ class MotorWESNParams(WESNParams):
 
 
 def mexican_hat(s: npt.ArrayLike) -> npt.NDArray[np.float64]:
-    """Mexican-hat wavelet ψ(s) = (1 − s²)·exp(−s²/2) (METHOD.md §3).
+    """Mexican-hat wavelet ψ(s) = (1 − s²)·exp(−s²/2) (docs/method.md §3).
 
     Parameters
     ----------
@@ -146,7 +146,7 @@ def mexican_hat(s: npt.ArrayLike) -> npt.NDArray[np.float64]:
 
 
 def morlet(s: npt.ArrayLike, omega0: float = 1.75) -> npt.NDArray[np.float64]:
-    """Real Morlet wavelet ψ(s) = cos(ω0·s)·exp(−s²/2) (METHOD.md §3).
+    """Real Morlet wavelet ψ(s) = cos(ω0·s)·exp(−s²/2) (docs/method.md §3).
 
     Parameters
     ----------

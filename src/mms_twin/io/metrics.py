@@ -1,4 +1,4 @@
-"""Run metrics of METHOD.md §7, computed from the trace columns alone.
+"""Run metrics of docs/method.md §7, computed from the trace columns alone.
 
 Because they read only ``trace.parquet``'s columns (names from :mod:`mms_twin.io.trace`), anyone
 can recompute ``summary.json``'s metrics from the trace.
@@ -90,16 +90,16 @@ def compute_metrics(
     control_period: float,
     reversal_window: float = REVERSAL_WINDOW,
 ) -> dict[str, float]:
-    """Metrics of one run (METHOD.md §7), as plain finite floats in SI units.
+    """Metrics of one run (docs/method.md §7), as plain finite floats in SI units.
 
     Parameters
     ----------
     trace : mapping str -> array_like, each shape (n,)
         Trace columns (:func:`mms_twin.io.trace.standard_columns` names). Needs ``time``,
         ``error``, ``envelope``, ``reference_velocity``, ``motor{i}_torque``, ``motor{i}_bias``
-        and ``backlash{i}``; ``penetration`` is used if present.
+        and ``z{i}``; ``penetration`` is used if present.
     backlash_half_width : float
-        alpha, rad, load side (METHOD.md §1): motor i is in the backlash band while |z_i| < alpha.
+        alpha, rad, load side (docs/method.md §1): motor i is in the backlash band while |z_i| < alpha.
     steady_start : float
         s; the steady window is ``time >= steady_start``.
     control_period : float
@@ -115,10 +115,11 @@ def compute_metrics(
         ``envelope_violation_fraction``: share of ticks with |e| >= rho_env (in [0, 1]);
         ``reversal_peak_error``: largest |e| within ``reversal_window`` after any reversal (rad),
         ``reversal_count``;
-        ``bias_energy`` = ∫Σ_i|ω_i|dt (N·m·s) and ``bias_energy_sq`` = ∫Σ_i ω_i²dt (N²·m²·s),
+        ``bias_impulse`` = ∫Σ_i|ω_i|dt (N·m·s) and ``bias_copper_integral`` = ∫Σ_i ω_i²dt (N²·m²·s, proportional to the copper loss
+        the bias costs: R·∫Σi²dt = (R/k_t²)·∫Σω²dt),
         both from the bias torque ω_i **motor side**;
         ``control_energy`` = ∫Σ_i u_i²dt (N²·m²·s) from the applied torque **motor side**
-        (multiply by n² for the load-referred u_i of METHOD.md §1);
+        (multiply by n² for the load-referred u_i of docs/method.md §1);
         ``band_time_fraction``: share of ticks with any |z_i| < alpha (in [0, 1]); sensitive to
         alpha itself (a loaded mesh sits at |z| = alpha + T/k, a hair outside), so also:
         ``mesh_open_fraction``: share of ticks with any mesh transmitting no torque
@@ -139,7 +140,7 @@ def compute_metrics(
 
     Notes
     -----
-    METHOD.md §7: e(t) = theta_m - y_d; the envelope rho_env(t) = (rho0 - rho_inf)·e^(-l·t) +
+    docs/method.md §7: e(t) = theta_m - y_d; the envelope rho_env(t) = (rho0 - rho_inf)·e^(-l·t) +
     rho_inf is the scenario's, already evaluated per tick in the ``envelope`` column.
     """
     if not control_period > 0:
@@ -154,7 +155,7 @@ def compute_metrics(
     ref_velocity = np.asarray(trace["reference_velocity"], dtype=np.float64)
     torque = _motor_stack(trace, "motor{i}_torque")
     bias = _motor_stack(trace, "motor{i}_bias")
-    backlash = _motor_stack(trace, "backlash{i}")
+    backlash = _motor_stack(trace, "z{i}")
 
     # A diverged last tick may hold NaN; keep it out rather than poison every number.
     finite = np.isfinite(error)
@@ -194,8 +195,8 @@ def compute_metrics(
         "envelope_violation_fraction": violation,
         "reversal_peak_error": peak,
         "reversal_count": float(reversals.size),
-        "bias_energy": integral(np.abs(bias).sum(axis=0)),
-        "bias_energy_sq": integral((bias * bias).sum(axis=0)),
+        "bias_impulse": integral(np.abs(bias).sum(axis=0)),
+        "bias_copper_integral": integral((bias * bias).sum(axis=0)),
         "control_energy": integral((torque * torque).sum(axis=0)),
         "band_time_fraction": float(np.count_nonzero(in_band) / n) if n else 0.0,
         "mesh_open_fraction": open_fraction,

@@ -2,7 +2,7 @@
 
 Writes into one directory::
 
-    comparison.json   controller -> metrics (the DESIGN.md contract; SI units)
+    comparison.json   controller -> metrics (docs/contracts.md; SI units)
     comparison.md     a Markdown table, one row per controller, units in the headers, and the
                       command that regenerates it
     error.png         tracking error over time per controller, with the ±envelope
@@ -40,7 +40,7 @@ TABLE_COLUMNS: tuple[tuple[str, str, float, str], ...] = (
     ("steady_max_abs_error", "steady max abs e (mrad)", 1e3, "{:.4g}"),
     ("envelope_violation_fraction", "envelope violated (% of ticks)", 100.0, "{:.2f}"),
     ("reversal_peak_error", "reversal peak abs e (mrad)", 1e3, "{:.4g}"),
-    ("bias_energy", "bias energy ∫Σ|ω|dt (N·m·s)", 1.0, "{:.4g}"),
+    ("bias_impulse", "bias impulse ∫Σ|ω|dt (N·m·s)", 1.0, "{:.4g}"),
     ("control_energy", "control energy ∫Σu²dt (N²·m²·s)", 1.0, "{:.4g}"),
     ("mesh_open_fraction", "a mesh open (% of time)", 100.0, "{:.1f}"),
     ("flank_changes", "flank changes per motor", 1.0, "{:.0f}"),
@@ -48,7 +48,7 @@ TABLE_COLUMNS: tuple[tuple[str, str, float, str], ...] = (
 """Columns of ``comparison.md``; torques and energies are motor side."""
 
 _BAR_METRICS = ("rms_error", "max_abs_error", "reversal_peak_error",
-                "envelope_violation_fraction", "bias_energy", "control_energy")  # fmt: skip
+                "envelope_violation_fraction", "bias_impulse", "control_energy")  # fmt: skip
 _MOTOR_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728")
 _CONTROLLER_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f")
 
@@ -213,7 +213,7 @@ def _reversal_figure(traces: Mapping[str, _Trace], scenario_name: str, alpha: fl
     axes = np.atleast_2d(fig.subplots(n, 2, sharex=True, squeeze=False))
     where = f"first reversal of dy_d/dt at t = {t_rev:.3f} s" if t_rev is not None else "no reversal: run start"
     fig.suptitle(f"{scenario_name}: around the {where}")
-    torque_cols, bias_cols, z_cols = (motor_columns(p) for p in ("motor{i}_torque", "motor{i}_bias", "backlash{i}"))
+    torque_cols, bias_cols, z_cols = (motor_columns(p) for p in ("motor{i}_torque", "motor{i}_bias", "z{i}"))
     for row, (name, tr) in enumerate(traces.items()):
         t = tr["time"]
         sel = (t >= lo) & (t <= hi)

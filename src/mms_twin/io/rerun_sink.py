@@ -1,6 +1,6 @@
 """Rerun logging of a run: buffered trace columns, the gear train in 3D, and a blueprint.
 
-Performance rule (DESIGN.md): never one ``rr.log`` per tick. The loop buffers ticks in a
+Performance rule (docs/contracts.md): never one ``rr.log`` per tick. The loop buffers ticks in a
 :class:`~mms_twin.io.trace.TraceBuffer` and hands a block of rows to :meth:`RerunSink.send_chunk`,
 which sends each entity's block with one ``send_columns`` call. ``rr.log`` is used only for
 static data (series styles, meshes, view coordinates).
@@ -44,7 +44,7 @@ TIMELINE = "sim_time"
 """Name of the Rerun timeline (a duration, s of simulated time)."""
 
 JOINT_NAMES: tuple[str, ...] = (LOAD_NAME, *MOTOR_NAMES)
-"""Hinge joints posed in the 3D view (DESIGN.md contract); each one's body is drawn."""
+"""Hinge joints posed in the 3D view (docs/contracts.md); each one's body is drawn."""
 
 # Motor colours shared by every per-motor plot and the 3D pinions (tab10-like, RGB).
 MOTOR_COLORS: tuple[tuple[int, int, int], ...] = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40))
@@ -206,7 +206,7 @@ class RerunSink:
         The twin's model, for the 3D view; ``None`` leaves the view out.
     joint_names : sequence of str, optional
         Hinge joints whose bodies are drawn and posed (default ``load``, ``motor1``..``motor4``,
-        the DESIGN.md contract); entity ``world/<joint>`` holds that joint's body.
+        docs/contracts.md); entity ``world/<joint>`` holds that joint's body.
     display_rate : float, optional
         Hz, rate of the 3D poses sent by :meth:`send_chunk` (default 30).
     recording_id : str or None, optional
@@ -406,12 +406,10 @@ class RerunSink:
     def _panels(self, *, live: bool) -> tuple[Any, ...]:
         import rerun.blueprint as rrb
 
-        # Room for the plots: side panels closed, the time panel down to its play bar.
-        playback = (
-            {"play_state": rrb.components.PlayState.Following}
-            if live
-            else {"play_state": rrb.components.PlayState.Playing, "loop_mode": rrb.components.LoopMode.All}
-        )
+        # Room for the plots: side panels closed, the time panel down to its play bar. Since
+        # rerun-sdk 0.45 the play state is no longer a blueprint field: the viewer plays a file
+        # from the start and follows a live source by itself, so a file only asks to loop.
+        playback = {} if live else {"loop_mode": rrb.components.LoopMode.All}
         return (
             rrb.BlueprintPanel(state="collapsed"),
             rrb.SelectionPanel(state="collapsed"),
@@ -472,7 +470,7 @@ class RerunSink:
         for i, (tq, bias) in enumerate(zip(motor_columns("motor{i}_torque"), motor_columns("motor{i}_bias")), 1):
             send(f"torque/motor{i}", np.column_stack([cols[tq], cols[bias]]))
         alpha = np.full(time.size, self._alpha)
-        send("backlash", np.column_stack([*(cols[z] for z in motor_columns("backlash{i}")), alpha, -alpha]))
+        send("backlash", np.column_stack([*(cols[z] for z in motor_columns("z{i}")), alpha, -alpha]))
         for pattern, entity in (
             ("motor{i}_angle", "state/motor_angle"),
             ("motor{i}_velocity", "state/motor_velocity"),

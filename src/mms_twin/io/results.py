@@ -1,4 +1,4 @@
-"""Result files of one run: ``trace.parquet`` and ``summary.json`` (DESIGN.md contracts).
+"""Result files of one run: ``trace.parquet`` and ``summary.json`` (docs/contracts.md).
 
 Every file is written atomically: into a temporary file in the same directory, flushed to disk,
 then renamed over the target with :func:`os.replace`. A run interrupted mid-write leaves at most

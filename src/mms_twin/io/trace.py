@@ -9,13 +9,13 @@ Layout of the standard schema (one row per control tick, all float64, SI units):
     load_angle, load_velocity  rad, rad/s, true load state
     reference                  y_d, rad
     reference_velocity         dy_d/dt, rad/s
-    error                      e = load_angle - reference, rad (METHOD.md §7)
+    error                      e = load_angle - reference, rad (docs/method.md §7)
     envelope                   rho_env(t), rad, the scenario's prescribed envelope
     motor1_angle..motor4_angle             rad, motor side
     motor1_velocity..motor4_velocity       rad/s, motor side
     motor1_torque..motor4_torque           N·m, applied, motor side (bias included)
     motor1_bias..motor4_bias               N·m, the bias part of the torque, motor side
-    backlash1..backlash4                   z_i = motor_angle_i/n - load_angle, rad, load side
+    z1..z4                                 z_i = motor_angle_i/n - load_angle, rad, load side
     mesh1_torque..mesh4_torque             N·m, transmitted to the load, load side
     penetration                m, deepest tooth penetration in the last period
     ctrl.<name>                the controller's ``signal_names``, in its order
@@ -59,7 +59,7 @@ MOTOR_QUANTITIES: tuple[str, ...] = (
     "motor{i}_velocity",
     "motor{i}_torque",
     "motor{i}_bias",
-    "backlash{i}",
+    "z{i}",
     "mesh{i}_torque",
 )
 """Per-motor column patterns, each expanded for i = 1..4 into four adjacent columns."""

@@ -1,1 +1,1 @@
-"""Plants: the MuJoCo gear-train twin and the lumped model of METHOD.md §1, one interface."""
+"""Plants: the MuJoCo gear-train twin and the lumped model of docs/method.md §1, one interface."""

@@ -65,7 +65,7 @@ class PlantState:
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class LumpedParams:
-    """Parameters of the lumped model of METHOD.md §1, load-referred, as identified on the twin.
+    """Parameters of the lumped model of docs/method.md §1, load-referred, as identified on the twin.
 
     Attributes
     ----------

@@ -1,4 +1,4 @@
-"""External disturbance torques T_d of METHOD.md §1: constant + sinusoid on load and motors, and
+"""External disturbance torques T_d of docs/method.md §1: constant + sinusoid on load and motors, and
 band-limited random torque on the load.
 
 Model (ours; the paper leaves T_d unspecified)::

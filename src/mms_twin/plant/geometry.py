@@ -45,7 +45,7 @@ class GearTrainSpec:
         Standard pressure angle, degrees.
     circular_backlash : float
         Total circular backlash b at the load pitch circle, m. Load-side free play of one pinion
-        is b / R_load (METHOD.md §1: alpha = b / (2 R)).
+        is b / R_load (docs/method.md §1: alpha = b / (2 R)).
     motor_inertia : float
         Rotor + pinion inertia about the motor axis, kg·m², motor side (n² times it = the
         load-referred J_i; 0.002 gives 0.05 as in the paper).
@@ -224,7 +224,7 @@ class GearTrainSpec:
 
     @property
     def backlash_half_width(self) -> float:
-        """alpha = b / (2 R_load), rad, load side (METHOD.md §1)."""
+        """alpha = b / (2 R_load), rad, load side (docs/method.md §1)."""
         return 0.5 * self.backlash_angle
 
     @property
@@ -234,7 +234,7 @@ class GearTrainSpec:
 
     @property
     def load_referred_motor_inertia(self) -> float:
-        """J_i = n² J_rotor, kg·m² (METHOD.md §1 units)."""
+        """J_i = n² J_rotor, kg·m² (docs/method.md §1 units)."""
         return self.gear_ratio**2 * self.motor_inertia
 
     @property

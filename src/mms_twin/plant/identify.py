@@ -12,13 +12,13 @@ Experiments (ours; each a few thousand physics steps)
   free play is the load-side angle between the two touches (declared: b / R_load = 2·alpha).
 * **Mesh stiffness k** (load-referred, one mesh, load free): pinion 1 alone in mesh, started at
   rest on its flank, is driven by constant torques tau; after the start transient the mesh
-  torque is T = J_m·a + b_m·w (load equation, METHOD.md §1) and the deflection is
+  torque is T = J_m·a + b_m·w (load equation, docs/method.md §1) and the deflection is
   delta = z_1 - e_1 (e_1 its measured touch angle), both averaged over a window to beat the
   contact chatter; k is the least-squares slope of T against delta over the torque levels.
 * **Mesh damping c**: the same single mesh, from rest on the flank, is hit by a torque step;
   c is the value for which the lumped one-mesh model
   J_r·d²delta/dt² + c·d delta/dt + k·delta = J_r·u/J_i, J_r = J_i·J_m/(J_i+J_m)
-  (METHOD.md §1 with D_alpha linear on the flank) best fits the twin's delta(t) (golden section
+  (docs/method.md §1 with D_alpha linear on the flank) best fits the twin's delta(t) (golden section
   on the RMS error; the fit residual is reported).
 * **Reflected inertias** from the joint-space mass matrix (mj_fullM): J_i = n²·M[motor, motor],
   J_m = M[load, load].
@@ -304,7 +304,7 @@ def _static_point(rig: _Rig, touch: float, torque: float) -> tuple[float, float]
         deflection += rig.z(0) - touch
         velocity += float(d.qvel[rig.load_v])
     w1 = float(d.qvel[rig.load_v])
-    # Load equation (METHOD.md §1 with one mesh): J_m·a = T - b_m·w.
+    # Load equation (docs/method.md §1 with one mesh): J_m·a = T - b_m·w.
     mesh = g.load_inertia * (w1 - w0) / (n_avg * dt) + g.load_damping * velocity / n_avg
     return mesh, deflection / n_avg
 
@@ -380,7 +380,7 @@ def _coastdown(geometry: GearTrainSpec, speed: float, seconds: float) -> float:
 
 
 class _MomentumBalance:
-    """Load-referred momentum residual of the running rig (ours, METHOD.md §1 summed over the
+    """Load-referred momentum residual of the running rig (ours, docs/method.md §1 summed over the
     five shafts, the internal mesh forces cancelling but for what the meshes lose)::
 
         p = J_m·w_m + n·J_rotor·sum_i(phi_dot_i)

@@ -1,6 +1,6 @@
-"""The lumped plant of METHOD.md §1: four motor inertias, one load inertia, dead-zone meshes.
+"""The lumped plant of docs/method.md §1: four motor inertias, one load inertia, dead-zone meshes.
 
-Equations (load-referred, METHOD.md §1 / paper eqs. 1–2; disturbances *added*, see
+Equations (load-referred, docs/method.md §1 / paper eqs. 1–2; disturbances *added*, see
 :mod:`mms_twin.plant.disturbance`)::
 
     J_i·θ̈_i = u_i + n·T_dmi - n·T_fmi(n·θ̇_i) - b_i·θ̇_i - T_i          i = 1..4
@@ -86,7 +86,7 @@ def internal_timestep_limit(
 
 @njit(cache=True, inline="always")
 def _mesh_torque(z: float, z_dot: float, k: float, c: float, alpha: float, unilateral: bool) -> float:
-    """T = k·D_α(z) + c·ż·[|z| >= α] (METHOD.md §1), optionally never pulling."""
+    """T = k·D_α(z) + c·ż·[|z| >= α] (docs/method.md §1), optionally never pulling."""
     if z >= alpha:
         t = k * (z - alpha) + c * z_dot
         if unilateral and t < 0.0:
@@ -154,7 +154,7 @@ def _advance(
 
 
 class LumpedPlant:
-    """METHOD.md §1 as a :class:`~mms_twin.plant.base.Plant` (motor side at its interface).
+    """docs/method.md §1 as a :class:`~mms_twin.plant.base.Plant` (motor side at its interface).
 
     Parameters
     ----------

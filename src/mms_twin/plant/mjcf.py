@@ -1,6 +1,6 @@
 """Gear-train geometry -> MuJoCo model (MjSpec), the generator of ``models/mms4.xml``.
 
-Layout (DESIGN.md contract): the load gear at the origin on hinge ``load`` (axis +z); four pinions
+Layout (docs/contracts.md): the load gear at the origin on hinge ``load`` (axis +z); four pinions
 at azimuth 0°, 90°, 180°, 270° at the standard centre distance, each on its own hinge
 ``motor1..motor4`` with axis -z, so that a positive motor angle turns the load positively
 (external gears counter-rotate) and theta_i = motor_angle_i / n is directly comparable with
@@ -15,7 +15,7 @@ z_i = motor_angle_i / n - load_angle is zero mid-gap and |z_i| <= alpha is the f
 Collision: every tooth is one convex mesh geom (the extruded involute outline of
 :meth:`GearTrainSpec.tooth_profile`); load teeth have contype 1 / conaffinity 2, pinion teeth
 contype 2 / conaffinity 1, so pinions collide with the load gear only. Hubs and shafts are visual
-(group 1, no collision). Solver settings are DESIGN.md's prototype findings, kept by the tests:
+(group 1, no collision). Solver settings (docs/plant.md, "Contact settings, and why"), kept by the tests:
 PGS, implicitfast, solref time constant = contact_timeconst_factor × timestep (Newton let teeth
 pass through each other in the prototype).
 """

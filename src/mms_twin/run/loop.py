@@ -113,7 +113,7 @@ def run_loop(
 
     i_motor_angle, i_motor_velocity = group("motor{}_angle"), group("motor{}_velocity")
     i_motor_torque, i_motor_bias = group("motor{}_torque"), group("motor{}_bias")
-    i_backlash, i_mesh = group("backlash{}"), group("mesh{}_torque")
+    i_backlash, i_mesh = group("z{}"), group("mesh{}_torque")
     signal_names = controller.signal_names
     i_signals = np.array([col[f"ctrl.{name}"] for name in signal_names], dtype=np.intp)
     row = np.zeros(len(columns))

@@ -1,7 +1,7 @@
 """One scenario run end to end: build, loop, metrics, result files, recording.
 
 :func:`run_scenario` is what ``mms-twin run`` calls. It writes ``summary.json``,
-``trace.parquet`` and ``recording.rrd`` into the output directory (DESIGN.md contract), keeps
+``trace.parquet`` and ``recording.rrd`` into the output directory (docs/contracts.md), keeps
 what was recorded when the plant diverges, and returns a :class:`RunOutcome` whose ``exit_code``
 follows the CLI contract (0 ok, 1 envelope violated under ``check``, 3 diverged; 130 when
 stopped by Ctrl-C, with the rows recorded until then written as for a divergence).

@@ -49,7 +49,7 @@ class ScenarioError(ValueError):
 class EnvelopeSpec:
     """Prescribed envelope of the load error, ρ_env(t) = (ρ0 − ρ∞)·e^{−l·t} + ρ∞ (rad, rad, 1/s).
 
-    CI passes a run only if |e(t)| < ρ_env(t) at every sample (METHOD.md §7).
+    CI passes a run only if |e(t)| < ρ_env(t) at every sample (docs/method.md §7).
 
     Attributes
     ----------
@@ -75,7 +75,7 @@ class EnvelopeSpec:
             raise ValueError(f"envelope.decay must be > 0, got {self.decay}")
 
     def sample(self, time: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-        """ρ_env at ``time`` (s), rad; the PPF of METHOD.md §5 used as the CI envelope (§7)."""
+        """ρ_env at ``time`` (s), rad; the PPF of docs/method.md §5 used as the CI envelope (§7)."""
         return (self.rho0 - self.rho_inf) * np.exp(-self.decay * time) + self.rho_inf
 
 
@@ -85,7 +85,7 @@ class PlantConfig(BaseModel):
     model_config = _MODEL
     kind: Literal["twin", "lumped"] = Field(
         "twin", description='"twin": MuJoCo with tooth contact; "lumped": the dead-zone model of '
-        "METHOD.md §1 with parameters identified on the twin"
+        "docs/method.md §1 with parameters identified on the twin"
     )
     torque_limit: float = Field(5.0, gt=0, description="motor torque limit, N·m, motor side")
     penetration_limit: float | None = Field(
