@@ -63,6 +63,7 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
         out_dir=out_dir,
         spawn=args.spawn,
         connect_url=args.connect,
+        web=args.web,
         check=args.check,
         quiet=args.quiet,
         command=_command_line(argv),
@@ -86,7 +87,30 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     print(f"results in {out_dir}/: {', '.join(files)}")
     if s["files"]["recording"]:
         print(f"  view: rerun {out_dir / 'recording.rrd'}")
+    if args.web and outcome.sink is not None and outcome.sink.web_url:
+        _serve_until_interrupted(outcome.sink)
     return outcome.exit_code
+
+
+def _serve_until_interrupted(sink) -> None:
+    """Keep the web viewer of a finished run up until Ctrl-C (or SIGTERM)."""
+    import signal
+    import time
+
+    print(f"serving the run at {sink.web_url} until Ctrl-C", flush=True)
+
+    def stop(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        sink.stop_serving()
 
 
 def _cmd_validate(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -199,6 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", metavar="NAME", help="override the scenario's controller")
     live = p.add_mutually_exclusive_group()
     live.add_argument("--spawn", action="store_true", help="open the Rerun viewer and stream live")
+    live.add_argument("--web", action="store_true",
+                      help="serve the Rerun web viewer (for a headless machine): prints the URL to open, "
+                      "streams the run live and keeps serving it until Ctrl-C")
     live.add_argument("--connect", metavar="URL", help="stream to a running Rerun viewer (rerun+http://host:9876/proxy)")
     p.add_argument("--check", action="store_true", help="exit 1 if the envelope or a [check] bound is violated")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -187,6 +187,24 @@ def body_meshes(
     return out
 
 
+class _Tee:
+    """Two recording streams fed as one (the run's main stream and the web viewer's)."""
+
+    def __init__(self, *streams: Any) -> None:
+        self._streams = streams
+
+    def log(self, *args: Any, **kwargs: Any) -> None:
+        for stream in self._streams:
+            stream.log(*args, **kwargs)
+
+    def send_columns(self, *args: Any, **kwargs: Any) -> None:
+        for stream in self._streams:
+            stream.send_columns(*args, **kwargs)
+
+    def flush(self, **kwargs: Any) -> None:
+        self._streams[0].flush(**kwargs)
+
+
 class RerunSink:
     """Send a run to Rerun: a ``.rrd`` file, a spawned viewer, and/or a running viewer.
 
@@ -197,7 +215,13 @@ class RerunSink:
     recording_path : path or None
         Where to save the recording (``recording.rrd``); ``None`` for no file.
     spawn : bool, optional
-        Start a local viewer and stream to it (never in tests or CI).
+        Start the native viewer (the wheel's ``rerun`` executable) and stream to it. When it
+        cannot start (no display), :attr:`viewer_error` says why and the other sinks go on.
+    spawn_port : int or None, optional
+        gRPC port of the spawned viewer (default: a free port).
+    web : bool, optional
+        Serve the run over gRPC on 127.0.0.1 and host the Rerun web viewer for it; the address
+        to open is :attr:`web_url`. Both servers live as long as this process.
     connect_url : str or None, optional
         Stream to a running viewer, e.g. ``rerun+http://127.0.0.1:9876/proxy``.
     backlash_half_width : float
@@ -233,7 +257,8 @@ class RerunSink:
         joint_names: Sequence[str] = JOINT_NAMES,
         display_rate: float = 30.0,
         recording_id: str | None = None,
-        spawn_port: int = 9876,
+        spawn_port: int | None = None,
+        web: bool = False,
     ) -> None:
         if not backlash_half_width >= 0:
             raise ValueError(f"rerun.backlash_half_width must be >= 0, got {backlash_half_width}")
@@ -264,18 +289,50 @@ class RerunSink:
             self._path.with_name(f".{self._path.name}.partial") if self._path is not None else None
         )
         sinks: list[Any] = []
+        self.viewer_error: str | None = None
+        """Why a live viewer (``spawn``/``web``) could not be started (``None``: it was, or none
+        was asked for). The run goes on without it; the file is unaffected."""
+        self.web_url: str | None = None
+        """With ``web``: the address to open in a browser."""
+        self.viewer = None
         if spawn:
-            # Start the viewer without connecting, so it can be one sink among several.
-            rr.spawn(port=spawn_port, connect=False)
-            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{spawn_port}/proxy"))
+            from mms_twin.io.rerun_viewer import ViewerUnavailable, spawn_viewer
+
+            try:
+                self.viewer = spawn_viewer(port=spawn_port)
+                sinks.append(rr.GrpcSink(self.viewer.url))
+            except ViewerUnavailable as err:
+                self.viewer_error = f"--spawn: {err}"
+        web_sink = None
+        if web:
+            from mms_twin.io.rerun_viewer import free_port, web_viewer_url
+
+            grpc_port, web_port = free_port(), free_port()
+            try:
+                # The server keeps every message for viewers that connect late (a browser opened
+                # after the run has finished still gets the whole run).
+                web_sink = rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc_port)
+                rr.serve_web_viewer(web_port=web_port, open_browser=False,
+                                    connect_to=f"rerun+http://127.0.0.1:{grpc_port}/proxy")
+                self.web_url = web_viewer_url(web_port=web_port, grpc_port=grpc_port)
+            except Exception as err:  # the web viewer is optional: never the run's end
+                self.viewer_error = f"--web: cannot serve the Rerun web viewer ({err})"
         if connect_url is not None:
             sinks.append(rr.GrpcSink(connect_url))
         if self._partial is not None:
             self._partial.parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(self._partial))
-        self.enabled = bool(sinks)
-        self._rec = rr.RecordingStream(application_id, recording_id=recording_id, default_enabled=self.enabled)
+        self.enabled = bool(sinks) or web_sink is not None
+        self._main_rec = rr.RecordingStream(application_id, recording_id=recording_id, default_enabled=self.enabled)
         self._sinks = sinks
+        self._web_sink = web_sink
+        self._web_rec = None
+        self._rec: Any = self._main_rec
+        if web_sink is not None:
+            # The web server lives on its own stream so that closing the file (which ends the
+            # main stream) leaves it serving until :meth:`stop_serving`.
+            self._web_rec = rr.RecordingStream(application_id, recording_id=recording_id)
+            self._rec = _Tee(self._main_rec, self._web_rec)
         if not self.enabled:
             return
         if model is not None:
@@ -303,7 +360,10 @@ class RerunSink:
         """Attach sinks with the blueprint, then log the static data."""
         rr = self._rr
         self._columns = tuple(columns)
-        self._rec.set_sinks(*self._sinks, default_blueprint=self.blueprint(self._columns))
+        if self._sinks:
+            self._main_rec.set_sinks(*self._sinks, default_blueprint=self.blueprint(self._columns))
+        if self._web_rec is not None:
+            self._web_rec.set_sinks(self._web_sink, default_blueprint=self.blueprint(self._columns, live=True))
         rec = self._rec
         rec.log("load/angle", rr.SeriesLines(
             names=["load angle", "reference", "reference + envelope", "reference - envelope"],
@@ -337,7 +397,7 @@ class RerunSink:
                     face_rendering=rr.components.MeshFaceRendering.DoubleSided,
                 ), static=True)  # fmt: skip
 
-    def blueprint(self, columns: Sequence[str]) -> Any:
+    def blueprint(self, columns: Sequence[str], *, live: bool | None = None) -> Any:
         """The layout the viewer opens with (checked by screenshot, docs/img/rerun_viewer.png).
 
         Left: load angle vs reference ± envelope, error ± envelope, the four motor torques with
@@ -384,7 +444,8 @@ class RerunSink:
                                             plot_legend=rrb.Corner2D.RightTop))  # fmt: skip
         shares = ([4] if self._model is not None else []) + [2] + ([2] if wesn else [])
         layout = rrb.Horizontal(left, rrb.Vertical(*right, row_shares=shares), column_shares=[3, 2])
-        live = any(not isinstance(sink, self._rr.FileSink) for sink in self._sinks)
+        if live is None:
+            live = any(not isinstance(sink, self._rr.FileSink) for sink in self._sinks)
         return rrb.Blueprint(layout, *self._panels(live=live))
 
     def _eye(self) -> Any:
@@ -568,15 +629,23 @@ class RerunSink:
             self._start(())
         try:
             self._rec.flush(timeout_sec=self.flush_timeout)
+            if self._web_rec is not None:
+                self._web_rec.flush(timeout_sec=self.flush_timeout)
         except RuntimeError as exc:
             # A viewer that went away must not cost the run its file: note it and carry on.
             self.stream_error = str(exc)
             warnings.warn(f"Rerun stream failed, the recording file is still written: {exc}", stacklevel=2)
         finally:
-            self._rec.disconnect()  # closes the file sink, writing its footer
+            self._main_rec.disconnect()  # closes the file sink, writing its footer
         if self._partial is not None and self._path is not None:
             os.replace(self._partial, self._path)
         return self._path
+
+    def stop_serving(self) -> None:
+        """End the web viewer's gRPC server (``web``); the file and other sinks are unaffected."""
+        if self._web_rec is not None:
+            self._web_rec.disconnect()
+            self._web_rec = None
 
     def __enter__(self) -> RerunSink:
         return self

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import shlex
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -32,12 +33,17 @@ EXIT_INTERRUPTED = 130  # the shell's convention for a run stopped by Ctrl-C (SI
 
 @dataclasses.dataclass(frozen=True)
 class RunOutcome:
-    """Result of :func:`run_scenario`: the summary written, where, and the exit code."""
+    """Result of :func:`run_scenario`: the summary written, where, and the exit code.
+
+    ``sink`` is the Rerun sink of the run (closed), or ``None``; with ``web`` its server still
+    serves the run until ``sink.stop_serving()``.
+    """
 
     summary: dict[str, Any]
     out_dir: Path
     exit_code: int
     trace: dict[str, np.ndarray]
+    sink: Any = None
 
 
 def sample_signals(scenario: Scenario) -> Signals:
@@ -84,6 +90,7 @@ def run_scenario(
     out_dir: str | Path,
     spawn: bool = False,
     connect_url: str | None = None,
+    web: bool = False,
     check: bool = False,
     quiet: bool = False,
     command: str | None = None,
@@ -98,7 +105,7 @@ def run_scenario(
     signals = sample_signals(scenario)
 
     sink = None
-    if scenario.outputs.recording or spawn or connect_url:
+    if scenario.outputs.recording or spawn or connect_url or web:
         from mms_twin.io.rerun_sink import RerunSink  # rerun import is slow: only when used
 
         sink = RerunSink(
@@ -109,7 +116,15 @@ def run_scenario(
             model=_view_model(plant, scenario),
             display_rate=scenario.outputs.display_rate,
             recording_id=f"{scenario.name}-{scenario.controller}-seed{scenario.seed}",
+            web=web,
         )
+        # Live viewers are optional: say once why one is missing, or where it is, and go on.
+        if sink.viewer_error:
+            print(f"mms-twin: warning: {sink.viewer_error}; the run goes on without it", file=sys.stderr)
+        if sink.viewer is not None:
+            print(f"live view: Rerun viewer at {sink.viewer.url} (pid {sink.viewer.process.pid})", file=sys.stderr)
+        if sink.web_url:
+            print(f"live view: open {sink.web_url} in a browser", file=sys.stderr)
     progress = Progress(scenario.duration, label=f"{scenario.name}:{scenario.controller}", quiet=quiet)
 
     def on_chunk(trace, start: int, stop: int) -> None:
@@ -118,7 +133,7 @@ def run_scenario(
         progress.update(stop * scenario.control_period)
 
     # live viewers want frequent chunks; a file only needs few
-    chunk_ticks = 200 if (spawn or connect_url) else 2000
+    chunk_ticks = 200 if (spawn or connect_url or web) else 2000
     wall_start = time.perf_counter()
     result: LoopResult = run_loop(
         plant, controller, signals, rng=plant_rng, faults=FaultSchedule(scenario.faults),
@@ -182,7 +197,7 @@ def run_scenario(
         code = EXIT_ENVELOPE
     else:
         code = EXIT_OK
-    return RunOutcome(summary=summary, out_dir=out_dir, exit_code=code, trace=trace)
+    return RunOutcome(summary=summary, out_dir=out_dir, exit_code=code, trace=trace, sink=sink)
 
 
 def default_out_dir(scenario: Scenario) -> Path:
