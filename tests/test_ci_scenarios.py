@@ -41,7 +41,8 @@ def test_ci_scenario_stays_inside_its_envelope(path, tmp_path):
         assert check["ok"], f"{path.name}: {key} = {check['value']:.3e} exceeds {check['bound']:.3e}"
     assert outcome.exit_code == 0
     rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
-    if rerun and scenario.outputs.recording:
+    assert rerun is not None, "no `rerun` executable next to the interpreter or on PATH (it ships with rerun-sdk)"
+    if scenario.outputs.recording:
         proc = subprocess.run([rerun, "rrd", "verify", str(tmp_path / "recording.rrd")],
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0, proc.stderr

@@ -219,8 +219,7 @@ def test_trace_numbers_reproduce_the_summary_metrics(twin_run):
 def test_rerun_rrd_verify_accepts_the_recording(twin_run):
     _, _, out, _ = twin_run
     rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
-    if rerun is None:
-        pytest.skip("no `rerun` executable next to the interpreter or on PATH (rerun-sdk's CLI)")
+    assert rerun is not None, "no `rerun` executable next to the interpreter or on PATH (it ships with rerun-sdk)"
     proc = subprocess.run(
         [rerun, "rrd", "verify", str(out / "recording.rrd")],
         capture_output=True, text=True, env=ENV, timeout=120,

@@ -29,7 +29,7 @@ def test_local_processes_and_in_process_runs_agree(tmp_path):
 
 
 def test_a_dask_cluster_runs_the_same_comparison(tmp_path):
-    distributed = pytest.importorskip("distributed")
+    import distributed  # the test extra installs it: a missing one must fail, not skip
     scenario = parse_scenario(TINY)
     local = compare(scenario, ["pid", "proposed"], out_dir=tmp_path / "local", jobs=1, log=lambda _: None)
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,

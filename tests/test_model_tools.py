@@ -46,8 +46,7 @@ def test_render_draws_the_gear_train_headless(tmp_path):
         [sys.executable, "-m", "mms_twin.cli", "model", "render", "--out", str(out), "--width", "160", "--height", "120"],
         capture_output=True, text=True, env=env, timeout=120,
     )
-    if proc.returncode == 2 and "OpenGL" in proc.stderr:
-        pytest.skip(f"no headless OpenGL here: {proc.stderr.strip()}")
+    # Mesa's EGL is installed by .ci/run: without it this fails rather than skips
     assert proc.returncode == 0, proc.stderr
     image = imread(out)
     assert image.shape[:2] == (120, 160)

@@ -104,8 +104,7 @@ def recording(tmp_path_factory, model):
 
 def test_rrd_verify_accepts_the_recording(recording):
     cli = rerun_cli()
-    if cli is None:
-        pytest.skip("rerun CLI not installed")
+    assert cli is not None, "the rerun CLI ships with rerun-sdk: it must be next to the interpreter or on PATH"
     path, _ = recording
     result = subprocess.run([cli, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
@@ -204,8 +203,7 @@ def test_sink_without_outputs_does_nothing(tmp_path, model):
 
 def test_close_without_data_still_gives_a_valid_file(tmp_path):
     cli = rerun_cli()
-    if cli is None:
-        pytest.skip("rerun CLI not installed")
+    assert cli is not None, "the rerun CLI ships with rerun-sdk: it must be next to the interpreter or on PATH"
     path = RerunSink(recording_path=tmp_path / "empty.rrd", backlash_half_width=ALPHA).close()
     assert subprocess.run([cli, "rrd", "verify", str(path)], capture_output=True, timeout=120).returncode == 0
 
