@@ -23,6 +23,32 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
+SYSTEM_PACKAGES = ("xvfb", "xauth", "mesa-vulkan-drivers", "libegl-mesa0")
+"""Debian packages the real viewer needs here: a virtual display and a software Vulkan."""
+
+
+def _system_tools_present() -> bool:
+    return shutil.which("Xvfb") is not None and any(Path("/usr/share/vulkan/icd.d").glob("lvp_icd.*.json"))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def system_tools():
+    """Xvfb and Mesa's lavapipe, installed once when missing and allowed (root with apt-get), so
+    the suite runs on a fresh machine; otherwise these tests fail saying what to install (a
+    missing tool never turns into a silent skip)."""
+    if _system_tools_present():
+        return
+    apt = shutil.which("apt-get")
+    if apt and os.geteuid() == 0:
+        subprocess.run([apt, "update", "-qq"], check=True, capture_output=True, timeout=600)
+        subprocess.run([apt, "install", "-y", "-qq", "--no-install-recommends", *SYSTEM_PACKAGES],
+                       check=True, capture_output=True, timeout=1200,
+                       env={**os.environ, "DEBIAN_FRONTEND": "noninteractive"})
+    assert _system_tools_present(), (
+        f"the live-viewer tests need {', '.join(SYSTEM_PACKAGES)}: "
+        f"apt-get install {' '.join(SYSTEM_PACKAGES)}"
+    )
+
 SCENARIO = Path(__file__).parents[1] / "scenarios" / "paper_sine.toml"
 ENV = {**os.environ, "RERUN_ANALYTICS": "0"}
 
