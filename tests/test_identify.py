@@ -132,7 +132,7 @@ def test_committed_identification_is_current(report: IdentificationReport) -> No
     fresh = dataclasses.asdict(report.lumped)
     for name, value in dataclasses.asdict(committed.lumped).items():
         assert value == pytest.approx(fresh[name], rel=1e-6), (
-            f"models/mms4.identified.json is stale in {name}: run `mms-twin model identify --write`"
+            f"src/mms_twin/data/mms4.identified.json is stale in {name}: run `mms-twin model identify --write`"
         )
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
@@ -16,6 +18,8 @@ from mms_twin.plant.mjcf import (
     to_xml,
 )
 
+COMMITTED_MODEL = Path(__file__).resolve().parents[1] / DEFAULT_MODEL_PATH  # the checkout's models/mms4.xml
+
 
 @pytest.fixture(scope="module")
 def model() -> mujoco.MjModel:
@@ -23,13 +27,13 @@ def model() -> mujoco.MjModel:
 
 
 def test_committed_model_is_the_generator_default_output() -> None:
-    assert DEFAULT_MODEL_PATH.read_text() == to_xml(GearTrainSpec()), (
+    assert COMMITTED_MODEL.read_text() == to_xml(GearTrainSpec()), (
         "models/mms4.xml is stale: run `mms-twin model export`"
     )
 
 
 def test_committed_model_loads_plugin_free_with_contract_names() -> None:
-    m = mujoco.MjModel.from_xml_path(str(DEFAULT_MODEL_PATH))
+    m = mujoco.MjModel.from_xml_path(str(COMMITTED_MODEL))
     assert m.nplugin == 0
     for name in (LOAD_NAME, *MOTOR_NAMES):
         assert m.joint(name).type == mujoco.mjtJoint.mjJNT_HINGE

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 
@@ -11,9 +12,23 @@ from mms_twin.plant.mjcf import DEFAULT_MODEL_PATH, to_xml
 from mms_twin.plant.model_tools import bare_physics_rate, check, export
 
 
-def test_check_reports_ratio_and_committed_file() -> None:
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_check_reports_ratio_and_committed_file(monkeypatch) -> None:
+    monkeypatch.chdir(REPO)
     text = check()
     assert "matches the generator" in text and "ratio 5.0" in text
+
+
+def test_check_outside_a_checkout_uses_the_generator_and_refuses_a_stale_copy(tmp_path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert "not a checkout); generator used" in check(seconds=0.05)
+    stale = tmp_path / DEFAULT_MODEL_PATH
+    stale.parent.mkdir()
+    stale.write_text(to_xml(GearTrainSpec()).replace("mms4", "mms4-edited", 1))
+    with pytest.raises(RuntimeError, match=r"models/mms4\.xml differs from the generator output"):
+        check(seconds=0.05)
 
 
 def test_check_other_geometry_skips_the_committed_file() -> None:
@@ -23,7 +38,7 @@ def test_check_other_geometry_skips_the_committed_file() -> None:
 
 def test_export_writes_the_generator_output(tmp_path) -> None:
     path = export(tmp_path / "m.xml")
-    assert path.read_text() == to_xml(GearTrainSpec()) == DEFAULT_MODEL_PATH.read_text()
+    assert path.read_text() == to_xml(GearTrainSpec()) == (REPO / DEFAULT_MODEL_PATH).read_text()
 
 
 def test_bare_rate_is_positive_and_consistent() -> None:

@@ -12,6 +12,7 @@ from mms_twin.control.ppf import (
     inverse_transform,
     rho,
     rho_rate,
+    rho_samples,
     transform,
     transform_derivative,
     transform_scalar,
@@ -28,6 +29,13 @@ def test_rho_decays_from_rho0_to_rho_inf_monotonically():
     for x in (0.0 + h, 0.3, 2.0):
         numeric = (rho(x + h, 0.05, 2e-3, 2.0) - rho(x - h, 0.05, 2e-3, 2.0)) / (2 * h)
         assert rho_rate(x, 0.05, 2e-3, 2.0) == pytest.approx(numeric, rel=1e-5)
+
+
+def test_rho_over_an_array_is_the_scalar_rho_at_each_time():
+    t = np.array([-1.0, 0.0, 1e-3, 0.37, 2.0, 8.0])
+    samples = rho_samples(t, 0.05, 2e-3, 2.0)
+    np.testing.assert_allclose(samples, [rho(x, 0.05, 2e-3, 2.0) for x in t], rtol=1e-15, atol=0.0)
+    assert samples[0] == samples[1] == pytest.approx(0.05)  # before the start: rho0
 
 
 @pytest.mark.parametrize(("lo", "hi"), [(1.0, 1.0), (0.5, 2.0)])

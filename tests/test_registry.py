@@ -104,9 +104,33 @@ def test_every_controller_satisfies_the_protocol_and_is_deterministic(name):
     assert np.all(np.isfinite(first))
 
 
-def test_tick_cost_returns_seconds_per_tick():
-    cost = tick_cost("pid", n_ticks=50)
-    assert isinstance(cost, float) and cost > 0.0
+def test_tick_cost_is_the_fastest_pass_per_tick_after_a_warm_up(monkeypatch):
+    """On a fake clock that a stub controller advances per step: warm-up steps are not timed,
+    every timed pass starts from a reset and covers n_ticks steps, the fastest pass wins."""
+    import mms_twin.control.bench as bench
+
+    clock = {"now": 0.0}
+    calls = {"steps": 0, "resets": 0}
+    per_pass_cost = iter([3e-6, 1e-6, 2e-6])  # seconds per step in timed passes 1..3
+
+    class Stub:
+        cost = 50e-6  # warm-up steps: expensive, must not show in the result
+
+        def step(self, m, r):
+            calls["steps"] += 1
+            clock["now"] += self.cost
+
+        def reset(self):
+            calls["resets"] += 1
+            self.cost = next(per_pass_cost)
+
+    monkeypatch.setattr(bench, "make_controller", lambda *a, **k: Stub())
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: clock["now"])
+    cost = tick_cost("pid", n_ticks=400, design=DESIGN, repeats=3)
+    assert cost == pytest.approx(1e-6, rel=1e-9)
+    assert calls["resets"] == 3 and calls["steps"] == 200 + 3 * 400
+    with pytest.raises(ValueError, match="n_ticks must be >= 1, got 0"):
+        tick_cost("pid", n_ticks=0, design=DESIGN)
 
 
 def test_measurement_types_are_untouched():

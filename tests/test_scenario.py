@@ -3,11 +3,14 @@ file, field and rule named, and a resolved scenario round-trips."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import tomllib
 from pathlib import Path
 
 import pytest
 
+from mms_twin.control.registry import CONTROLLER_NAMES, params_type
 from mms_twin.run.scenario import ScenarioError, load_scenario, parse_scenario
 
 SCENARIOS = sorted((Path(__file__).parents[1] / "scenarios").glob("*.toml"))
@@ -23,7 +26,37 @@ def test_every_shipped_scenario_validates_and_says_what_it_shows(path):
     scenario = load_scenario(path)
     assert scenario.name == path.stem
     assert path.read_text().lstrip().startswith("#"), "each scenario opens with a comment saying what it shows"
-    assert scenario.controller_params() is not None
+
+
+def _leaves(table, prefix=()):
+    for key, value in table.items():
+        if isinstance(value, dict):
+            yield from _leaves(value, (*prefix, key))
+        else:
+            yield (*prefix, key), value
+
+
+@pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.stem)
+def test_each_controller_table_reaches_the_parameters_and_the_rest_stays_default(path):
+    scenario = load_scenario(path)
+    tables = tomllib.loads(path.read_text())["controllers"]
+    for name in CONTROLLER_NAMES:
+        params = scenario.controller_params(name)
+        assert type(params) is params_type(name)
+        table = dict(_leaves(tables.get(name, {})))
+        defaults = dict(_leaves(dataclasses.asdict(params_type(name)())))
+        for key, value in _leaves(dataclasses.asdict(params)):
+            expected = table.get(key, defaults[key])
+            assert value == (tuple(expected) if isinstance(expected, list) else expected), (name, key)
+    assert scenario.controller_params() == scenario.controller_params(scenario.controller)
+
+
+def test_the_packaged_default_scenario_is_scenarios_paper_sine():
+    from mms_twin.data import DEFAULT_SCENARIO
+
+    assert DEFAULT_SCENARIO.read_text() == (SCENARIOS[0].parent / "paper_sine.toml").read_text(), (
+        "src/mms_twin/data/paper_sine.toml must be a copy of scenarios/paper_sine.toml"
+    )
 
 
 @pytest.mark.parametrize(

@@ -1,5 +1,7 @@
 """TraceBuffer and the trace schema: rows land where the schema says, growth keeps data."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -7,8 +9,10 @@ from mms_twin.io.trace import (
     BASE_COLUMNS,
     MOTOR_QUANTITIES,
     TraceBuffer,
+    TraceLayout,
     motor_columns,
     standard_columns,
+    trace_layout,
 )
 
 
@@ -24,6 +28,36 @@ def test_standard_columns_order_and_motor_groups_are_adjacent():
         assert cols[first : first + 4] == names
     for name in ("motor3_torque", "motor2_bias", "z4", "mesh1_torque", "penetration"):
         assert name in cols
+
+
+def test_layout_gives_every_schema_column_exactly_one_place_named_after_it():
+    cols = standard_columns(["e1", "wesn_norm"])
+    at = trace_layout(cols)
+    owner = {}
+    for field in (f.name for f in dataclasses.fields(TraceLayout)):
+        place = getattr(at, field)
+        for j in range(len(cols))[place] if isinstance(place, slice) else [place]:
+            assert j not in owner, f"{cols[j]} placed by both {owner[j]} and {field}"
+            owner[j] = field
+    assert sorted(owner) == list(range(len(cols)))
+    assert [cols[j] for j in range(len(cols))[at.z]] == ["z1", "z2", "z3", "z4"]
+    assert cols[at.load_angle] == "load_angle" and cols[at.penetration] == "penetration"
+    assert cols[at.signals] == ("ctrl.e1", "ctrl.wesn_norm")
+    assert trace_layout(standard_columns([])).signals == slice(len(cols) - 2, len(cols) - 2)
+
+
+def test_layout_refuses_columns_outside_the_schema_or_split_blocks():
+    cols = list(standard_columns(["e1"]))
+    j = cols.index("envelope") + 1
+    with pytest.raises(ValueError, match=r"1 column\(s\) outside the standard schema"):
+        trace_layout([*cols[:j], "extra", *cols[j:]])
+    with pytest.raises(ValueError, match="ctrl.<name> columns must be the contiguous tail"):
+        trace_layout([*cols, "extra"])
+    swapped = cols.copy()
+    i = cols.index("motor1_torque")
+    swapped[i], swapped[i + 1] = swapped[i + 1], swapped[i]
+    with pytest.raises(ValueError, match=r"motor\{i\}_torque must be 4 adjacent columns in motor order"):
+        trace_layout(swapped)
 
 
 def test_standard_columns_rejects_empty_signal_name():

@@ -14,18 +14,6 @@ import numpy as np
 from mms_twin.control.base import DesignModel, Measurement, Reference
 from mms_twin.control.registry import make_controller
 
-DEFAULT_DESIGN = DesignModel(
-    gear_ratio=5.0,
-    motor_inertia=0.05,
-    load_inertia=1.0,
-    mesh_stiffness=1.0e6,
-    mesh_damping=50.0,
-    backlash_half_width=1.0e-3,
-    torque_limit=5.0,
-)
-"""The twin's default numbers (docs/plant.md), load-referred."""
-
-
 def synthetic_inputs(
     n_ticks: int, *, design: DesignModel, control_period: float
 ) -> list[tuple[Measurement, Reference]]:
@@ -76,7 +64,7 @@ def tick_cost(
     n_ticks: int = 5000,
     *,
     params: object | Mapping[str, object] | None = None,
-    design: DesignModel = DEFAULT_DESIGN,
+    design: DesignModel,
     control_period: float = 1.0e-3,
     seed: int = 0,
     repeats: int = 3,
@@ -97,7 +85,7 @@ def tick_cost(
     params : dataclass, mapping or None
         Controller parameters (None: defaults).
     design : DesignModel
-        Nominal plant.
+        Nominal plant (``mms-twin bench`` passes the scenario's, identified on the twin).
     control_period : float
         s.
     seed : int
@@ -124,4 +112,4 @@ def tick_cost(
     return best
 
 
-__all__ = ["DEFAULT_DESIGN", "synthetic_inputs", "tick_cost"]
+__all__ = ["synthetic_inputs", "tick_cost"]

@@ -87,6 +87,24 @@ def rho(t: float, rho0: float, rho_inf: float, decay: float) -> float:
     return (rho0 - rho_inf) * math.exp(-decay * max(t, 0.0)) + rho_inf
 
 
+def rho_samples(
+    time: npt.ArrayLike, rho0: float, rho_inf: float, decay: float
+) -> npt.NDArray[np.float64]:
+    """ρ(t) of :func:`rho` over an array of times, elementwise (for whole signals, e.g. the
+    scenario's envelope on the control grid; :func:`rho` is the per-tick scalar form).
+
+    Parameters
+    ----------
+    time : array_like
+        Times since the funnel started, s (negative times are treated as 0).
+    rho0, rho_inf : float
+        ρ(0) and ρ∞, error unit.
+    decay : float
+        l, 1/s.
+    """
+    return (rho0 - rho_inf) * np.exp(-decay * np.maximum(time, 0.0)) + rho_inf
+
+
 def rho_rate(t: float, rho0: float, rho_inf: float, decay: float) -> float:
     """dρ/dt = −l·(ρ0 − ρ∞)·exp(−l·t), error unit per s.
 
@@ -192,6 +210,7 @@ __all__ = [
     "inverse_transform",
     "rho",
     "rho_rate",
+    "rho_samples",
     "transform",
     "transform_derivative",
     "transform_scalar",

@@ -20,13 +20,14 @@ Layout of the standard schema (one row per control tick, all float64, SI units):
     penetration                m, deepest tooth penetration in the last period
     ctrl.<name>                the controller's ``signal_names``, in its order
 
-Each per-motor quantity occupies four *adjacent* columns in motor order, so the loop can write a
-shape-(4,) array with one slice: ``row[i:i + 4] = motor_angles`` with
-``i = buf.index("motor1_angle")``.
+Each per-motor quantity occupies four *adjacent* columns in motor order, so a writer fills it
+from a shape-(4,) array with one slice. :func:`trace_layout` derives every position from the
+schema, so the closed loop writes by field, never by a typed-in name or number.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator, Sequence
 
 import numpy as np
@@ -38,9 +39,12 @@ __all__ = [
     "BASE_COLUMNS",
     "CTRL_PREFIX",
     "MOTOR_QUANTITIES",
+    "PENETRATION_COLUMN",
     "TraceBuffer",
+    "TraceLayout",
     "motor_columns",
     "standard_columns",
+    "trace_layout",
 ]
 
 BASE_COLUMNS: tuple[str, ...] = (
@@ -63,6 +67,9 @@ MOTOR_QUANTITIES: tuple[str, ...] = (
     "mesh{i}_torque",
 )
 """Per-motor column patterns, each expanded for i = 1..4 into four adjacent columns."""
+
+PENETRATION_COLUMN = "penetration"
+"""The scalar column between the per-motor blocks and the controller's signals."""
 
 CTRL_PREFIX = "ctrl."
 """Prefix of the controller's internal signals in the trace."""
@@ -94,12 +101,74 @@ def standard_columns(signal_names: Sequence[str]) -> tuple[str, ...]:
     columns = list(BASE_COLUMNS)
     for pattern in MOTOR_QUANTITIES:
         columns.extend(motor_columns(pattern))
-    columns.append("penetration")
+    columns.append(PENETRATION_COLUMN)
     for name in signal_names:
         if not name:
             raise ValueError(f"controller.signal_names must be non-empty strings, got {name!r}")
         columns.append(CTRL_PREFIX + name)
     return tuple(columns)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class TraceLayout:
+    """Where each quantity sits in a row of :func:`standard_columns`: an index per scalar column
+    (field name = column name) and a slice per per-motor block (field name = the pattern of
+    :data:`MOTOR_QUANTITIES` without ``{i}``, e.g. ``motor_angle``, ``z``, ``mesh_torque``).
+
+    ``signals`` is the slice of the ``ctrl.<name>`` columns, in the controller's order.
+    """
+
+    time: int
+    load_angle: int
+    load_velocity: int
+    reference: int
+    reference_velocity: int
+    error: int
+    envelope: int
+    penetration: int
+    motor_angle: slice
+    motor_velocity: slice
+    motor_torque: slice
+    motor_bias: slice
+    z: slice
+    mesh_torque: slice
+    signals: slice
+
+
+def _block_field(pattern: str) -> str:
+    return pattern.replace("{i}", "")
+
+
+def trace_layout(columns: Sequence[str]) -> TraceLayout:
+    """The :class:`TraceLayout` of ``columns`` (a :func:`standard_columns` schema).
+
+    Every column of the schema gets exactly one place: a schema column without a layout field
+    (or the reverse) is a ``TypeError`` here, so the schema and its writers cannot drift apart.
+
+    Raises
+    ------
+    ValueError
+        If a per-motor block is not four adjacent columns in motor order, or the controller's
+        signals are not the contiguous tail.
+    """
+    cols = tuple(columns)
+    index = {name: j for j, name in enumerate(cols)}
+    places: dict[str, int | slice] = {name: index[name] for name in (*BASE_COLUMNS, PENETRATION_COLUMN)}
+    for pattern in MOTOR_QUANTITIES:
+        names = motor_columns(pattern)
+        first = index[names[0]]
+        if cols[first:first + len(names)] != names:
+            raise ValueError(f"trace.columns: {pattern} must be {len(names)} adjacent columns in motor order")
+        places[_block_field(pattern)] = slice(first, first + len(names))
+    ctrl = [j for j, name in enumerate(cols) if name.startswith(CTRL_PREFIX)]
+    start = ctrl[0] if ctrl else len(cols)
+    if ctrl != list(range(start, len(cols))):
+        raise ValueError(f"trace.columns: the {CTRL_PREFIX}<name> columns must be the contiguous tail")
+    places["signals"] = slice(start, len(cols))
+    covered = sum(1 if isinstance(p, int) else p.stop - p.start for p in places.values())
+    if covered != len(cols):
+        raise ValueError(f"trace.columns: {len(cols) - covered} column(s) outside the standard schema")
+    return TraceLayout(**places)  # type: ignore[arg-type]
 
 
 class TraceBuffer:

@@ -63,6 +63,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any
 
@@ -71,12 +73,13 @@ import numpy as np
 import numpy.typing as npt
 
 from mms_twin import LOAD_NAME, MOTOR_NAMES
+from mms_twin.data import IDENTIFIED_PARAMETERS, on_disk
 from mms_twin.plant.base import LumpedParams
 from mms_twin.plant.geometry import GearTrainSpec
 from mms_twin.plant.mjcf import PINION_BODIES, build_model
 
-DEFAULT_IDENTIFIED_PATH: Path = Path(__file__).resolve().parents[3] / "models" / "mms4.identified.json"
-"""Where the default rig's identified parameters are committed (``models/``)."""
+DEFAULT_IDENTIFIED_PATH: Traversable = IDENTIFIED_PARAMETERS
+"""The default rig's identified parameters, package data (``mms_twin/data/mms4.identified.json``)."""
 
 
 
@@ -584,17 +587,24 @@ def identify(geometry: GearTrainSpec, *, torque_limit: float = 5.0) -> Identific
     )
 
 
-def write_identified(report: IdentificationReport, path: str | Path | None = None) -> Path:
-    """Write ``report`` as JSON (default ``models/mms4.identified.json``); returns the path."""
-    target = DEFAULT_IDENTIFIED_PATH if path is None else Path(path)
+def write_identified(report: IdentificationReport, path: str | Path | Traversable | None = None) -> Path:
+    """Write ``report`` as JSON (default: the package's :data:`DEFAULT_IDENTIFIED_PATH`, in a
+    checkout ``src/mms_twin/data/mms4.identified.json``); returns the path."""
+    if isinstance(path, str | os.PathLike):
+        target = Path(path)
+    else:
+        target = on_disk(DEFAULT_IDENTIFIED_PATH if path is None else path)
     target.parent.mkdir(parents=True, exist_ok=True)
     target.write_text(json.dumps(report.to_dict(), indent=2, sort_keys=True) + "\n")
     return target
 
 
-def load_identified(path: str | Path | None = None) -> IdentificationReport:
-    """Read a report written by :func:`write_identified` (default the committed one)."""
-    source = DEFAULT_IDENTIFIED_PATH if path is None else Path(path)
+def load_identified(path: str | Path | Traversable | None = None) -> IdentificationReport:
+    """Read a report written by :func:`write_identified` (default: the package's)."""
+    if isinstance(path, str | os.PathLike):
+        source: Path | Traversable = Path(path)
+    else:
+        source = DEFAULT_IDENTIFIED_PATH if path is None else path
     try:
         data = json.loads(source.read_text())
     except FileNotFoundError:

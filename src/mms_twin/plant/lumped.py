@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time as _time
 
 import numpy as np
 import numpy.typing as npt
@@ -322,95 +321,3 @@ class LumpedPlant:
 
     def _motor_angles(self) -> npt.NDArray[np.float64]:
         return self.gear_ratio * self._x[0:4]
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class LumpedRate:
-    """Speed of the lumped plant on this machine (from :func:`lumped_rate`).
-
-    Attributes
-    ----------
-    real_time_factor : float
-        Simulated seconds per wall-clock second (plant.step incl. disturbance and encoders).
-    control_steps_per_second : float
-        plant.step calls per wall-clock second.
-    physics_steps_per_second : float
-        Steps of ``physics_timestep`` per wall-clock second (compare with MuJoCo's mj_step rate).
-    internal_steps_per_second : float
-        Compiled-loop steps per wall-clock second.
-    internal_timestep, physics_timestep, control_period : float
-        s.
-    """
-
-    real_time_factor: float
-    control_steps_per_second: float
-    physics_steps_per_second: float
-    internal_steps_per_second: float
-    internal_timestep: float
-    physics_timestep: float
-    control_period: float
-
-
-DEFAULT_RATE_PARAMS = LumpedParams(
-    gear_ratio=5.0,
-    motor_inertia=0.05,
-    load_inertia=1.0,
-    mesh_stiffness=1.0e6,
-    mesh_damping=50.0,
-    backlash_half_width=0.0025,
-)
-
-
-def lumped_rate(
-    params: LumpedParams = DEFAULT_RATE_PARAMS,
-    *,
-    sim_time: float = 5.0,
-    control_period: float = 1.0e-3,
-    physics_timestep: float = 2.5e-4,
-    friction_motor: FrictionSpec | None = None,
-    friction_load: FrictionSpec | None = None,
-    torque_limit: float = 10.0,
-) -> LumpedRate:
-    """Time ``sim_time`` s of the lumped plant under a reversing open-loop drive (for
-    ``mms-twin bench``; first call includes numba's cache load, so one short warm-up runs first).
-
-    The default friction is Stribeck on both sides so the kernel cost is included.
-    """
-    if friction_motor is None:
-        friction_motor = FrictionSpec(model="stribeck", coulomb=0.05, static=0.08, viscous=1e-3)
-    if friction_load is None:
-        friction_load = FrictionSpec(model="stribeck", coulomb=0.5, static=0.8, viscous=1e-2)
-    plant = LumpedPlant(
-        params,
-        control_period=control_period,
-        physics_timestep=physics_timestep,
-        friction_motor=friction_motor,
-        friction_load=friction_load,
-        disturbance=DisturbanceSpec(),
-        sensors=SensorSpec(),
-        torque_limit=torque_limit,
-    )
-    n_periods = max(1, round(sim_time / control_period))
-    # Drive precomputed so only the plant is timed: 2 Hz reversing torque, half the limit.
-    t = np.arange(n_periods) * control_period
-    drive = 0.5 * torque_limit * np.sin(2.0 * math.pi * 2.0 * t)
-    torques = np.repeat(drive[:, None], N_MOTORS, axis=1)
-    plant.reset(np.random.default_rng(0))
-    for row in torques[: min(100, n_periods)]:
-        plant.step(row)
-    plant.reset(np.random.default_rng(0))
-    start = _time.perf_counter()
-    for row in torques:
-        plant.step(row)
-    wall = _time.perf_counter() - start
-    simulated = n_periods * control_period
-    n_physics = round(control_period / physics_timestep)
-    return LumpedRate(
-        real_time_factor=simulated / wall,
-        control_steps_per_second=n_periods / wall,
-        physics_steps_per_second=n_periods * n_physics / wall,
-        internal_steps_per_second=n_periods * plant.n_internal_steps / wall,
-        internal_timestep=plant.internal_timestep,
-        physics_timestep=physics_timestep,
-        control_period=control_period,
-    )

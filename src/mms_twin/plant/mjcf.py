@@ -22,7 +22,6 @@ pass through each other in the prototype).
 
 from __future__ import annotations
 
-import functools
 import math
 from pathlib import Path
 
@@ -32,9 +31,10 @@ import numpy as np
 from mms_twin import LOAD_NAME, MOTOR_NAMES
 from mms_twin.plant.geometry import GearTrainSpec
 
-DEFAULT_MODEL_PATH: Path = Path(__file__).resolve().parents[3] / "models" / "mms4.xml"
-"""The committed default model, ``models/mms4.xml`` in the repository (may be absent in an
-installed package: use :func:`build_model`, which needs no file)."""
+DEFAULT_MODEL_PATH: Path = Path("models") / "mms4.xml"
+"""The generated copy of the default model for the MuJoCo viewer, relative to the working
+directory (``models/mms4.xml`` at the root of a checkout). The package never needs it:
+:func:`build_model` builds the model from the geometry, so an installed wheel runs without it."""
 
 LOAD_BODY = "load_gear"
 PINION_BODIES: tuple[str, ...] = tuple(f"pinion{i + 1}" for i in range(len(MOTOR_NAMES)))
@@ -86,7 +86,7 @@ def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
     opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     # One contact per tooth pair: the teeth are prisms along the hinge axes, so where along the
     # face width the contact sits does not change the hinge dynamics, and fewer redundant
-    # contacts make PGS faster and the mesh force less noisy (measured, see DESIGN notes).
+    # contacts make PGS faster and the mesh force less noisy (docs/plant.md, contact settings).
     opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD
     # Exact constraint-space diagonal for the soft-contact regulariser R = (1-d)/d * A_ii. The
     # default approximation uses the bodies' translational inverse weights, which are zero for
@@ -195,9 +195,3 @@ def to_xml(geometry: GearTrainSpec | None = None) -> str:
         "Regenerate with `mms-twin model export`. -->\n"
     )
     return header + spec.to_xml()
-
-
-@functools.cache
-def default_xml() -> str:
-    """Cached :func:`to_xml` of the default rig."""
-    return to_xml(GearTrainSpec())

@@ -61,6 +61,9 @@ def render(
 def check(geometry: GearTrainSpec | None = None, *, seconds: float = 0.2) -> str:
     """Build the model, compare the committed file with the generator, drive it ``seconds``.
 
+    The committed file is :data:`~mms_twin.plant.mjcf.DEFAULT_MODEL_PATH` under the working
+    directory (checked only for the default rig, and only where it exists: in a checkout).
+
     Returns a short report; raises RuntimeError naming the problem (stale or missing committed
     file for the default rig, non-finite state, MuJoCo warnings, ratio off by > 0.5 %).
     """
@@ -73,7 +76,7 @@ def check(geometry: GearTrainSpec | None = None, *, seconds: float = 0.2) -> str
     )
     if g == GearTrainSpec():
         if not DEFAULT_MODEL_PATH.exists():
-            lines.append(f"committed model: {DEFAULT_MODEL_PATH} absent (installed package); generator used")
+            lines.append(f"committed model: no {DEFAULT_MODEL_PATH} in this directory (not a checkout); generator used")
         else:
             if DEFAULT_MODEL_PATH.read_text() != to_xml(g):
                 raise RuntimeError(

@@ -10,20 +10,23 @@ from __future__ import annotations
 import dataclasses
 import tempfile
 import time
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from mms_twin.run.build import build_controller, make_plant, seeds
+from mms_twin.data import DEFAULT_SCENARIO
+from mms_twin.run.build import build_controller, design_model, make_plant, seeds
 from mms_twin.run.loop import Signals, run_loop
 from mms_twin.run.runner import sample_signals
 from mms_twin.run.scenario import Scenario, load_scenario
 
-_DEFAULT_SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "paper_sine.toml"
-
 
 def _scenario(seconds: float, controller: str, kind: str = "twin") -> Scenario:
-    base = load_scenario(_DEFAULT_SCENARIO) if _DEFAULT_SCENARIO.is_file() else Scenario(name="bench")
+    """The default scenario (package data, a copy of ``scenarios/paper_sine.toml``) cut to
+    ``seconds``, on ``kind`` of plant and run by ``controller``."""
+    with resources.as_file(DEFAULT_SCENARIO) as path:
+        base = load_scenario(path)
     plant = base.plant.model_copy(update={"kind": kind})
     return base.model_copy(update={"duration": seconds, "plant": plant}).with_controller(controller)
 
@@ -82,11 +85,12 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     bare_period = substeps / bare["steps_per_second"]
     twin_period = _open_loop_period(scenario)
     closed_period, result = _closed_loop_period(scenario)
-    ctrl_tick = tick_cost(controller, n_ticks=2000, repeats=REPEATS)
+    design = design_model(scenario)
+    ctrl_tick = tick_cost(controller, n_ticks=2000, repeats=REPEATS, design=design)
 
     trace = result.trace
     with tempfile.TemporaryDirectory() as tmp:
-        sink = RerunSink(recording_path=Path(tmp) / "bench.rrd", backlash_half_width=1e-3,
+        sink = RerunSink(recording_path=Path(tmp) / "bench.rrd", backlash_half_width=design.backlash_half_width,
                          model=getattr(make_plant(scenario), "model", None))
         start = time.perf_counter()
         sink.send_chunk(trace.as_dict())

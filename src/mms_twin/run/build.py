@@ -1,9 +1,9 @@
 """Build the objects of a run from a scenario: the plant, the design model, the controller.
 
 The controller's nominal model comes from identification on the twin of the scenario's geometry
-(``mms-twin model identify``), never from the twin's internals: the committed
-``models/mms4.identified.json`` serves the default geometry, any other geometry is identified on
-the spot (a few seconds) and cached for the process.
+(``mms-twin model identify``), never from the twin's internals: the identified parameters shipped
+with the package (``mms_twin/data/mms4.identified.json``) serve the default geometry, any other
+geometry is identified on the spot (a few seconds) and cached for the process.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from mms_twin.control.base import Controller, Reference
-from mms_twin.io.trace import TraceBuffer, standard_columns
+from mms_twin.io.trace import TraceBuffer, standard_columns, trace_layout
 from mms_twin.plant.base import Plant, PlantDivergedError
 from mms_twin.run.faults import FaultSchedule
 
@@ -103,19 +103,8 @@ def run_loop(
     n_ticks = len(signals.time)
     columns = standard_columns(controller.signal_names)
     trace = TraceBuffer(columns, n_ticks)
-    col = {name: i for i, name in enumerate(columns)}
-    scalar = [col[n] for n in ("time", "load_angle", "load_velocity", "reference",
-                                "reference_velocity", "error", "envelope", "penetration")]
-    i_time, i_load, i_load_vel, i_ref, i_ref_vel, i_err, i_env, i_pen = scalar
-
-    def group(fmt: str) -> npt.NDArray[np.intp]:
-        return np.array([col[fmt.format(i)] for i in range(1, 5)])
-
-    i_motor_angle, i_motor_velocity = group("motor{}_angle"), group("motor{}_velocity")
-    i_motor_torque, i_motor_bias = group("motor{}_torque"), group("motor{}_bias")
-    i_backlash, i_mesh = group("z{}"), group("mesh{}_torque")
+    at = trace_layout(columns)
     signal_names = controller.signal_names
-    i_signals = np.array([col[f"ctrl.{name}"] for name in signal_names], dtype=np.intp)
     row = np.zeros(len(columns))
 
     controller.reset()
@@ -139,22 +128,22 @@ def run_loop(
             after = plant.state()
             applied = after.motor_torque
 
-            row[i_time] = t
-            row[i_load] = state.load_angle
-            row[i_load_vel] = state.load_velocity
-            row[i_ref] = reference.angle
-            row[i_ref_vel] = reference.velocity
-            row[i_err] = state.load_angle - reference.angle
-            row[i_env] = signals.envelope[k]
-            row[i_pen] = state.penetration
-            row[i_motor_angle] = state.motor_angles
-            row[i_motor_velocity] = state.motor_velocities
-            row[i_motor_torque] = applied
-            row[i_motor_bias] = out.bias_torque
-            row[i_backlash] = state.backlash
-            row[i_mesh] = state.mesh_torque
+            row[at.time] = t
+            row[at.load_angle] = state.load_angle
+            row[at.load_velocity] = state.load_velocity
+            row[at.reference] = reference.angle
+            row[at.reference_velocity] = reference.velocity
+            row[at.error] = state.load_angle - reference.angle
+            row[at.envelope] = signals.envelope[k]
+            row[at.penetration] = state.penetration
+            row[at.motor_angle] = state.motor_angles
+            row[at.motor_velocity] = state.motor_velocities
+            row[at.motor_torque] = applied
+            row[at.motor_bias] = out.bias_torque
+            row[at.z] = state.backlash
+            row[at.mesh_torque] = state.mesh_torque
             sig = out.signals
-            row[i_signals] = [sig[name] for name in signal_names]
+            row[at.signals] = [sig[name] for name in signal_names]
             trace.append(row)
             state = after
 

@@ -26,7 +26,8 @@ import numpy.typing as npt
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field
 
-from mms_twin.control.registry import CONTROLLER_NAMES, params_type
+from mms_twin.control.ppf import rho_samples
+from mms_twin.control.registry import CONTROLLER_NAMES, params_type, resolve_params
 from mms_twin.plant.disturbance import DisturbanceSpec
 from mms_twin.plant.friction import FrictionSpec
 from mms_twin.plant.geometry import GearTrainSpec
@@ -76,7 +77,7 @@ class EnvelopeSpec:
 
     def sample(self, time: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         """ρ_env at ``time`` (s), rad; the PPF of docs/method.md §5 used as the CI envelope (§7)."""
-        return (self.rho0 - self.rho_inf) * np.exp(-self.decay * time) + self.rho_inf
+        return rho_samples(time, self.rho0, self.rho_inf, self.decay)
 
 
 class PlantConfig(BaseModel):
@@ -106,7 +107,7 @@ class DesignConfig(BaseModel):
     model_config = _MODEL
     source: Literal["identified"] = Field(
         "identified", description="where the nominal model comes from: identification on the "
-        "twin of this geometry (models/mms4.identified.json for the default one)"
+        "twin of this geometry (for the default one, the package's mms_twin/data/mms4.identified.json)"
     )
     load_inertia_scale: float = Field(1.0, gt=0, description="factor on the identified J_m the controller assumes")
     motor_inertia_scale: float = Field(1.0, gt=0, description="factor on the identified J_i")
@@ -204,9 +205,10 @@ class Scenario(BaseModel):
         return int(math.floor(self.duration / self.control_period + 1e-9))
 
     def controller_params(self, name: str | None = None) -> object:
-        """The validated parameter dataclass of controller ``name`` (default: the scenario's)."""
+        """The validated parameter dataclass of controller ``name`` (default: the scenario's):
+        its ``[controllers.<name>]`` table over the defaults (:func:`~mms_twin.control.registry.resolve_params`)."""
         name = name or self.controller
-        return pydantic.TypeAdapter(params_type(name)).validate_python(self.controllers.get(name, {}))
+        return resolve_params(name, self.controllers.get(name, {}))
 
     def with_controller(self, name: str) -> Scenario:
         """The same scenario run by another controller (its table in ``controllers`` applies)."""
