@@ -8,8 +8,9 @@ import math
 
 import numpy as np
 import pytest
+from _plant_contract import check_plant_contract
 
-from mms_twin.plant.base import LumpedParams, Plant, PlantDivergedError
+from mms_twin.plant.base import LumpedParams, PlantDivergedError
 from mms_twin.plant.disturbance import DisturbanceSpec
 from mms_twin.plant.friction import FrictionSpec
 from mms_twin.plant.lumped import LumpedPlant, internal_timestep_limit
@@ -58,9 +59,9 @@ def _energy(plant: LumpedPlant) -> float:
     )
 
 
-def test_is_a_plant():
-    assert isinstance(_plant(), Plant)
+def test_keeps_the_plant_contract():
     plant = _plant()
+    check_plant_contract(plant, torque_limit=10.0)
     assert plant.backlash == pytest.approx(2 * ALPHA) and plant.gear_ratio == N
 
 

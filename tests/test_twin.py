@@ -7,9 +7,10 @@ import math
 import mujoco
 import numpy as np
 import pytest
+from _plant_contract import check_plant_contract
 
 from mms_twin import MOTOR_NAMES
-from mms_twin.plant.base import Plant, PlantDivergedError
+from mms_twin.plant.base import PlantDivergedError
 from mms_twin.plant.disturbance import DisturbanceSpec
 from mms_twin.plant.friction import Friction, FrictionSpec
 from mms_twin.plant.geometry import GearTrainSpec
@@ -37,9 +38,9 @@ def square(t: float, freqs: np.ndarray, amp: float) -> np.ndarray:
     return amp * np.sign(np.sin(2 * math.pi * freqs * t + np.arange(4) * 0.7) + 1e-12)
 
 
-def test_is_a_plant_with_declared_numbers() -> None:
+def test_keeps_the_plant_contract_with_declared_numbers() -> None:
     p = make()
-    assert isinstance(p, Plant)
+    check_plant_contract(p, torque_limit=5.0)
     g = p.geometry
     assert p.gear_ratio == g.gear_ratio and p.backlash == g.backlash_angle
     assert p.n_substeps == round(PERIOD / g.physics_timestep)
