@@ -62,7 +62,7 @@ ERROR_AXIS_ALPHAS = 3.0
 """The error view spans ±3·alpha: the spec scale (error within alpha), so the steady error and
 the settled envelope are readable; the initial envelope (rho0, tens of alpha) is cut off."""
 BACKLASH_AXIS_ALPHAS = 1.5
-"""The backlash view spans ±1.5·alpha: z_i rests on ±alpha and mesh compliance adds ~20 %."""
+"""The backlash view spans ±1.5·alpha: z_i rests on ±alpha and mesh compliance adds a little."""
 
 
 def _pale(color: tuple[int, int, int]) -> tuple[int, int, int]:
@@ -427,7 +427,7 @@ class RerunSink:
     def _scalars_column(self, values: npt.NDArray[np.float64]) -> Any:
         """``Scalars`` column of ``values`` (rows,) or (rows, series): one batch of ``series``
         scalars per row. Same result as ``rr.Scalars.columns(scalars=values)``, built directly
-        from the flat array with cached offsets because that call costs ~4x the rest here."""
+        from the flat array with cached offsets because that call costs more than the rest here."""
         rr = self._rr
         rows = values.shape[0]
         width = 1 if values.ndim == 1 else values.shape[1]
@@ -457,7 +457,7 @@ class RerunSink:
         time = cols["time"]
         if time.size == 0:
             return
-        # One time column for every entity; timedelta64 converts ~25x faster than float seconds.
+        # One time column for every entity; timedelta64 converts much faster than float seconds.
         index = [rr.TimeColumn(TIMELINE, duration=np.round(time * 1e9).astype("timedelta64[ns]"))]
         rec = self._rec
 
@@ -536,7 +536,7 @@ class RerunSink:
             pos[:, f] = data.xpos[body_ids]
             quat[:, f] = data.xquat[body_ids]
         index = [rr.TimeColumn(TIMELINE, duration=np.round(times * 1e9).astype("timedelta64[ns]"))]
-        # One transform per row; built directly (same Arrow data as rr.Transform3D.columns, ~4x
+        # One transform per row; built directly (same Arrow data as rr.Transform3D.columns,
         # cheaper).
         offsets = np.arange(frames + 1, dtype=np.int32)
         for b, joint in enumerate(self._joint_names):

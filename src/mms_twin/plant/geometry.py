@@ -71,10 +71,9 @@ class GearTrainSpec:
         penetration at this torque must stay below 0.02·module.
     n_profile_points : int
         Involute points per flank of each collision tooth (its convex hull is the collision
-        shape), spaced for equal chord sag; 24 keeps the sag near 1 µm (:meth:`flank_sag`),
-        below the mesh deflection at rated torque, so the mesh is linear (measured: with 12
-        points, ~5 µm sag, the static deflection has a ~6 µrad offset and T/delta varies 2x over
-        the torque range; with 24 it is proportional within ~7 %). Collision cost grows with it.
+        shape), spaced for equal chord sag (:meth:`flank_sag`); enough points keep the sag below
+        the mesh deflection at rated torque, so the load-deflection law is linear (what 12 and
+        24 points gave: docs/plant.md, "Contact settings, and why"). Collision cost grows with it.
     """
 
     __pydantic_config__ = ConfigDict(extra="forbid")

@@ -29,33 +29,29 @@ Experiments (ours; each a few thousand physics steps)
 * **Loaded-mesh loss** (ours). While its teeth carry torque, the twin loses load-referred
   momentum that no bearing accounts for, the more the more torque a mesh carries. Tooth
   friction is zero: it comes from the soft contact on the faceted flanks and depends on the
-  timestep too (at 0.25 ms about two thirds of the 0.5 ms loss at 1 rad/s); the mechanism is
-  not pinned down further. It is measured by momentum balance on the running train: with
-  p = J_m·w_m + n·J_rotor·Σφ̇_i the mesh forces
-  cancel in dp/dt but for this loss, the drive and bearing impulses are exact
-  (:class:`_MomentumBalance`), so the residual is the momentum the meshes lost.
+  timestep too; the mechanism is not pinned down further. It is measured by momentum balance
+  on the running train: with p = J_m·w_m + n·J_rotor·Σφ̇_i the mesh forces cancel in dp/dt but
+  for this loss, the drive and bearing impulses are exact (:class:`_MomentumBalance`), so the
+  residual is the momentum the meshes lost. What was measured on the default rig, and the
+  commands that show it: docs/plant.md, "Loaded-mesh loss".
 
   - Its law, at constant speed (each motor driving tau = torque_limit/2, the load braked by
-    4·n·tau): the loss torque L grows with the mesh torque and less than linearly with speed
-    (default rig, 12.5 N·m per mesh: L ≈ 0.038, 0.058, 0.079 N·m at 1, 2, 4 rad/s; at 5 N·m
-    per mesh roughly half of that), so it is not viscous. These points are reported
+    4·n·tau): the loss torque L (N·m, load-referred) grows with the mesh torque and less than
+    linearly with the speed, so it is not viscous. These points are reported
     (``steady_loss_*``), not used.
   - The lumped model has only viscous losses, so :func:`identify` gives it the viscous
-    equivalent b_x of the loss under the drive it is compared with: tau_i = (torque_limit/2)·
-    cos(2π·2 Hz·t) on every motor from rest, 1.5 s, six torque reversals each crossing every
-    gap; b_x is the least-squares fit of L = b_x·w to the loss over 25 ms windows (default
-    rig ≈ 0.009 N·m·s/rad). It is drive-specific: the same fit at 1 Hz gives ≈ 0.006, at 3 Hz
-    ≈ 0.013, over the loaded stretches alone (mesh torque high) ≈ 0.018, because the loss is
-    not viscous.
+    equivalent b_x (N·m·s/rad) of the loss under the drive it is compared with: tau_i =
+    (torque_limit/2)·cos(2π·2 Hz·t) on every motor from rest, 1.5 s, six torque reversals
+    each crossing every gap; b_x is the least-squares fit of L = b_x·w to the loss over 25 ms
+    windows. It is drive-specific (another frequency, or the loaded stretches alone, give
+    another b_x), because the loss is not viscous.
   - Where it goes: **motor_damping**, b_x/4 per motor. The loss happens at each loaded mesh
-    and scales with the number of them (motor 1 alone in mesh, same mesh torque and speed,
-    loses a quarter of what four meshes lose: 0.0091 against 0.0375 N·m at 1 rad/s), and
-    b_i is the lumped model's per-pinion term; it vanishes when a mesh opens, and b_i then
-    acts only on that free pinion (J_i/b_i ≈ 10 s, nothing over a millisecond gap crossing),
-    whereas on b_m it would keep braking the load with every gap open. In rigid motion only
-    b_m + 4·b_i matters, so the split shows only in the mesh states: with the loss on the
-    motors the backlash states z_i follow the twin slightly better (0.33·α against 0.35·α in
-    tests/test_twin_vs_lumped.py).
+    and scales with the number of them (one mesh alone, same mesh torque and speed, loses a
+    quarter of what four lose), and b_i is the lumped model's per-pinion term; it vanishes
+    when a mesh opens, and b_i then acts only on that free pinion (J_i/b_i is seconds, nothing
+    over a millisecond gap crossing), whereas on b_m it would keep braking the load with every
+    gap open. In rigid motion only b_m + 4·b_i matters, so the split shows only in the mesh
+    states, which follow the twin slightly better with the loss on the motors.
 """
 
 from __future__ import annotations
@@ -464,8 +460,8 @@ def _reversing_loss_damping(geometry: GearTrainSpec, *, ratio: float, amplitude:
     Over consecutive windows of ``LOSS_WINDOW`` the momentum residual (:class:`_MomentumBalance`)
     changes by ΔR_w = -∫L dt and the load turns by Δθ_w = ∫w dt; b_x is the least-squares
     ΔR_w = -b_x·Δθ_w, i.e. the viscous law L = b_x·w fitted to the loss rate. (A fit of R
-    itself against θ_m weighs the run by where the load happens to be: it moved by up to 40 %
-    when the bearing damping was changed, the windowed fit by under 10 %.)
+    itself against θ_m weighs the run by where the load happens to be, so it moves with the
+    bearing damping; the windowed fit much less: docs/plant.md, "Loaded-mesh loss".)
     """
     rig = _Rig(geometry)
     rig.reset()

@@ -168,8 +168,8 @@ class TwinPlant:
         |motor torque| limit, N·m, motor side (commands are clipped).
     penetration_limit : float, optional
         Deepest tooth penetration, m, before the run counts as diverged; default 0.1·module
-        (ours: a stable mesh stays below ~0.15 mm at the full torque limit, teeth passing
-        through each other go far deeper).
+        (ours: a stable mesh stays well below it at the torque limit, as tests/test_twin.py
+        checks under a reversing drive; teeth passing through each other go far deeper).
     """
 
     def __init__(
@@ -248,7 +248,7 @@ class TwinPlant:
 
     def _warm_up(self) -> None:
         """Call the compiled kernels once on the live arrays (exact runtime types), so loading
-        them (~0.1 s from numba's cache) is paid here, at build time, not inside the first
+        them from numba's cache is paid here, at build time, not inside the first
         control period of a timed run. Leaves the state dirty; :meth:`reset` cleans it."""
         _apply_friction(
             self._friction_params, self._qvel, self._qfrc, self._friction_dofs, self._drive,
