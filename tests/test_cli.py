@@ -467,7 +467,8 @@ def test_compare_refuses_an_empty_controller_list_with_exit_2(tmp_path):
 # --- model ---------------------------------------------------------------------------------------
 
 
-def test_model_check_reports_the_model_and_its_ratio():
+def test_model_check_reports_the_model_and_its_ratio(monkeypatch):
+    monkeypatch.chdir(ROOT)  # models/mms4.xml is looked up under the working directory
     code, stdout, _ = cli("model", "check")
     assert code == 0
     assert "mms4.xml" in stdout and "matches" in stdout

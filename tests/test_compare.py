@@ -19,6 +19,7 @@ TINY = {
 }
 
 
+@pytest.mark.slow
 def test_local_processes_and_in_process_runs_agree(tmp_path):
     scenario = parse_scenario(TINY)
     a = compare(scenario, ["pid", "proposed"], out_dir=tmp_path / "a", jobs=1, log=lambda _: None)
@@ -28,6 +29,7 @@ def test_local_processes_and_in_process_runs_agree(tmp_path):
         assert a[name]["seed"] == 5
 
 
+@pytest.mark.slow
 def test_a_dask_cluster_runs_the_same_comparison(tmp_path):
     distributed = pytest.importorskip("distributed")
     scenario = parse_scenario(TINY)

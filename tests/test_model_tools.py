@@ -48,6 +48,7 @@ def test_bare_rate_is_positive_and_consistent() -> None:
     assert rate["mean_contacts"] > 0
 
 
+@pytest.mark.slow
 def test_render_draws_the_gear_train_headless(tmp_path):
     """`mms-twin model render` in a fresh process (MuJoCo picks its GL backend at import)."""
     import subprocess

@@ -233,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--height", type=int, default=480)
     m = msub.add_parser("identify", help="measure ratio, free play, mesh stiffness/damping, inertias on the twin")
     m.add_argument("--scenario", help="use this scenario's geometry instead of the default")
-    m.add_argument("--write", action="store_true", help="write models/mms4.identified.json for scenarios to use")
+    m.add_argument("--write", action="store_true", help="write the package's identified parameters (mms_twin/data/mms4.identified.json) for scenarios to use")
     m.add_argument("--out", metavar="PATH", help="write the identification to PATH")
     p.set_defaults(func=_cmd_model)
 
