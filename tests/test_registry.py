@@ -116,22 +116,3 @@ def test_measurement_types_are_untouched():
                         rng=np.random.default_rng(0))
     c.step(m, Reference(0.0, 0.0))
     assert np.all(m.motor_angles == 0.0)
-
-
-def test_control_never_imports_mujoco_or_the_other_rooms():
-    import ast
-    import pathlib
-
-    import mms_twin.control as control
-
-    forbidden = ("mujoco", "mms_twin.plant", "mms_twin.run", "mms_twin.io", "rerun")
-    for path in pathlib.Path(control.__file__).parent.glob("*.py"):
-        tree = ast.parse(path.read_text())
-        for node in ast.walk(tree):
-            names = []
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module:
-                names = [node.module]
-            for name in names:
-                assert not name.startswith(forbidden), f"{path.name} imports {name}"

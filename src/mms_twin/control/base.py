@@ -1,78 +1,17 @@
-"""The controller interface: what goes in (encoder readings, reference), what comes out (torques).
+"""The controller side of the interface: the design model and the :class:`Controller` protocol.
 
-This is the boundary that would run on the real rig, so it stays small and typed. Sign and side
-conventions (see ``docs/method.md``):
-
-* motor-side quantities (``motor_angles``, ``motor_torque``) are what encoders and drives see;
-* load-referred quantities (``theta_i = motor_angle / n``, ``u_i = n * motor_torque``) are what
-  the design model of docs/method.md §1 uses; controllers convert internally with ``DesignModel``.
+What goes in and out at each tick (:class:`Measurement`, :class:`Reference`,
+:class:`ControlOutput`) and the motor count live in :mod:`mms_twin.interface`, shared with the
+plant; they are re-exported here so controllers import one module. Sign and side conventions:
+:mod:`mms_twin.interface`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
 from typing import Protocol, runtime_checkable
 
-import numpy as np
-import numpy.typing as npt
-
-N_MOTORS = 4
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class Measurement:
-    """What the rig's sensors report at one control tick.
-
-    Attributes
-    ----------
-    time : float
-        Controller clock, s.
-    motor_angles : ndarray, shape (4,)
-        Motor-shaft encoder angles, rad, motor side, order ``motor1..motor4``.
-    motor_velocities : ndarray, shape (4,)
-        Motor-shaft velocities from the encoder (count difference over one control period), rad/s.
-    load_angle : float
-        Load-shaft encoder angle, rad.
-    load_velocity : float
-        Load-shaft velocity from the encoder, rad/s.
-    """
-
-    time: float
-    motor_angles: npt.NDArray[np.float64]
-    motor_velocities: npt.NDArray[np.float64]
-    load_angle: float
-    load_velocity: float
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class Reference:
-    """Load reference at one tick: y_d (rad), dy_d/dt (rad/s), d2y_d/dt2 (rad/s^2)."""
-
-    angle: float
-    velocity: float
-    acceleration: float = 0.0
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class ControlOutput:
-    """What a controller commands at one tick.
-
-    Attributes
-    ----------
-    motor_torque : ndarray, shape (4,)
-        Total commanded motor torque, N·m, motor side (bias included).
-    bias_torque : ndarray, shape (4,)
-        The bias part of ``motor_torque``, N·m, motor side (zeros for controllers without bias).
-    signals : mapping str -> float
-        Internal signals worth logging (virtual controls, surface errors, CHD estimates, WESN
-        outputs and weight norms, bias activation, preload). Keys are the controller's
-        ``signal_names``; values are plain floats.
-    """
-
-    motor_torque: npt.NDArray[np.float64]
-    bias_torque: npt.NDArray[np.float64]
-    signals: Mapping[str, float]
+from mms_twin.interface import N_MOTORS, ControlOutput, Measurement, Reference
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -134,3 +73,6 @@ class Controller(Protocol):
     def reset(self) -> None: ...
 
     def step(self, measurement: Measurement, reference: Reference) -> ControlOutput: ...
+
+
+__all__ = ["N_MOTORS", "ControlOutput", "Controller", "DesignModel", "Measurement", "Reference"]

@@ -11,7 +11,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from mms_twin.control.base import DesignModel, Measurement, Reference
+from mms_twin.control.base import N_MOTORS, DesignModel, Measurement, Reference
 from mms_twin.control.registry import make_controller
 
 DEFAULT_DESIGN = DesignModel(
@@ -55,13 +55,13 @@ def synthetic_inputs(
         dy = 0.5 * w * math.cos(w * t)
         load = round((y - 1e-4 * math.sin(3 * t)) / q_load) * q_load
         flank = alpha if math.cos(w * t) >= 0 else -alpha
-        motors = np.round((load + flank + 1e-5 * np.arange(4)) * n / q_motor) * q_motor
+        motors = np.round((load + flank + 1e-5 * np.arange(N_MOTORS)) * n / q_motor) * q_motor
         out.append(
             (
                 Measurement(
                     time=t,
                     motor_angles=motors,
-                    motor_velocities=np.full(4, dy * n),
+                    motor_velocities=np.full(N_MOTORS, dy * n),
                     load_angle=load,
                     load_velocity=dy,
                 ),

@@ -63,6 +63,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import ConfigDict
 
+from mms_twin.control.base import N_MOTORS
 from mms_twin.control.ppf import PPFParams, rho
 
 PAIR_SIGNS: tuple[float, float, float, float] = (1.0, 1.0, -1.0, -1.0)
@@ -225,7 +226,7 @@ class AdaptiveBiasTorque:
         self.preload = self.params.initial_preload
         self.funnel_radius = self.rho0
         self.funnel_clipped = 0.0
-        self.omega = np.zeros(4)
+        self.omega = np.zeros(N_MOTORS)
         self.omega_list = [0.0, 0.0, 0.0, 0.0]
         self._t_switch = -math.inf
         self._t_on = 0.0
@@ -241,7 +242,7 @@ class AdaptiveBiasTorque:
             # switch-off; a seated motor that falls back into the band lost contact. Motors
             # still crossing to the driving flank after a switch-off do not count (ours: else
             # every switch-off would trigger the next switch-on).
-            for i in range(4):
+            for i in range(N_MOTORS):
                 zi = float(z[i])
                 if flank * zi >= band:
                     self._seated[i] = True
@@ -296,7 +297,7 @@ class AdaptiveBiasTorque:
         hi = d_hi - _FUNNEL_MARGIN
         offset = self.alpha + delta_b
         gain = p.gain
-        for i in range(4):
+        for i in range(N_MOTORS):
             eta = (PAIR_SIGNS[i] * z[i] - offset) / r
             if eta < lo:
                 eta, clipped = lo, 1.0
@@ -320,7 +321,7 @@ class AdaptiveBiasTorque:
             self.omega = np.array(w)
         else:
             self.omega_list = [0.0, 0.0, 0.0, 0.0]
-            self.omega = np.zeros(4)
+            self.omega = np.zeros(N_MOTORS)
         # Preload adaptation (Euler), projected onto [0, max_preload].
         rate = p.adaptation_rate * (beta * (-xi_sum) - p.leakage * t_hat)
         t_hat = t_hat + self.period * rate

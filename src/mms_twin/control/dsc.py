@@ -44,7 +44,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import ConfigDict
 
-from mms_twin.control.base import ControlOutput, DesignModel, Measurement, Reference
+from mms_twin.control.base import N_MOTORS, ControlOutput, DesignModel, Measurement, Reference
 from mms_twin.control.bias_torque import (
     AdaptiveBiasParams,
     AdaptiveBiasTorque,
@@ -394,7 +394,7 @@ class DynamicSurfaceController:
         limit = d.torque_limit
         saturated = 0.0
         tau = [0.0, 0.0, 0.0, 0.0]
-        for i in range(4):
+        for i in range(N_MOTORS):
             u = v
             if omega is not None:
                 u += omega[i]
@@ -407,7 +407,7 @@ class DynamicSurfaceController:
                 t, saturated = -limit, 1.0
             tau[i] = t
         bias_motor = (
-            np.zeros(4) if omega is None else np.array([w * inv_n for w in omega])
+            np.zeros(N_MOTORS) if omega is None else np.array([w * inv_n for w in omega])
         )
         values = (
             e1, e2, e3, e4,

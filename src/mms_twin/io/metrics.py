@@ -15,6 +15,7 @@ from collections.abc import Mapping
 import numpy as np
 import numpy.typing as npt
 
+from mms_twin.interface import N_MOTORS
 from mms_twin.io.trace import motor_columns
 
 __all__ = ["REVERSAL_WINDOW", "compute_metrics", "reversal_indices"]
@@ -69,7 +70,7 @@ MESH_OPEN_TORQUE = 1.0e-6
 
 def _mesh_contact(trace: Mapping[str, npt.ArrayLike], n: int) -> tuple[float, float]:
     """(share of ticks with any mesh open, mean sign changes of the mesh torque per motor)."""
-    names = [f"mesh{i}_torque" for i in range(1, 5)]
+    names = [f"mesh{i}_torque" for i in range(1, N_MOTORS + 1)]
     if n == 0 or not all(name in trace for name in names):
         return 0.0, 0.0
     mesh = np.stack([np.asarray(trace[name], dtype=np.float64) for name in names])

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from mms_twin.interface import N_MOTORS
 from mms_twin.io.metrics import reversal_indices
 from mms_twin.io.results import atomic_path, write_json
 from mms_twin.io.trace import motor_columns
@@ -218,7 +219,7 @@ def _reversal_figure(traces: Mapping[str, _Trace], scenario_name: str, alpha: fl
         t = tr["time"]
         sel = (t >= lo) & (t <= hi)
         ax_u, ax_z = axes[row]
-        for i in range(4):
+        for i in range(N_MOTORS):
             c = _MOTOR_COLORS[i]
             ax_u.plot(t[sel], tr[torque_cols[i]][sel], color=c, lw=1.1, label=f"motor{i + 1}")
             ax_u.plot(t[sel], tr[bias_cols[i]][sel], color=c, lw=0.9, ls="--")

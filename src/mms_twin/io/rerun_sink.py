@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from mms_twin import LOAD_NAME, MOTOR_NAMES
+from mms_twin.interface import LOAD_NAME, MOTOR_NAMES, N_MOTORS
 from mms_twin.io.trace import CTRL_PREFIX, motor_columns
 
 if TYPE_CHECKING:
@@ -319,7 +319,7 @@ class RerunSink:
                 colors=[color, _pale(color)], widths=[2, 1.5],
             ), static=True)  # fmt: skip
         rec.log("backlash", rr.SeriesLines(
-            names=[*(f"z{i}" for i in range(1, 5)), "+alpha", "-alpha"],
+            names=[*(f"z{i}" for i in range(1, N_MOTORS + 1)), "+alpha", "-alpha"],
             colors=[*MOTOR_COLORS, ALPHA_COLOR, ALPHA_COLOR], widths=[2, 2, 2, 2, 1, 1],
         ), static=True)  # fmt: skip
         for k, column in enumerate(wesn_signal_columns(self._columns)):
@@ -362,7 +362,7 @@ class RerunSink:
         torques = rrb.Grid(
             *(rrb.TimeSeriesView(origin=f"/torque/motor{i}", name=f"motor{i} torque & bias (N·m, motor side)",
                                  plot_legend=rrb.Corner2D.RightTop)
-              for i in range(1, 5)),
+              for i in range(1, N_MOTORS + 1)),
             grid_columns=2,
         )  # fmt: skip
         # Six series would hide the plot behind their legend; the title names the colours instead.

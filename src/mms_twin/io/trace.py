@@ -32,7 +32,7 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 import numpy.typing as npt
 
-from mms_twin import MOTOR_NAMES
+from mms_twin.interface import MOTOR_NAMES
 
 __all__ = [
     "BASE_COLUMNS",

@@ -2,7 +2,7 @@
 
 A plant advances one control period at a time under four motor-side torques held constant
 (zero-order hold), sub-stepping at its own physics timestep, and returns what the rig's sensors
-would read (:class:`mms_twin.control.base.Measurement`). Ground truth for logging and metrics is
+would read (:class:`mms_twin.interface.Measurement`). Ground truth for logging and metrics is
 available separately through :meth:`Plant.state`, which the controller never sees.
 """
 
@@ -14,7 +14,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from mms_twin.control.base import Measurement
+from mms_twin.interface import Measurement
 
 
 class PlantDivergedError(RuntimeError):

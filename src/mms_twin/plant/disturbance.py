@@ -24,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import ConfigDict
 
-from mms_twin.control.base import N_MOTORS
+from mms_twin.interface import N_MOTORS
 
 
 @dataclasses.dataclass(frozen=True, slots=True)

@@ -19,6 +19,8 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import ConfigDict
 
+from mms_twin.interface import N_MOTORS
+
 # Default MuJoCo solimp (dmin, dmax, width, midpoint, power): ours, MuJoCo's defaults; they give
 # the stiffness estimate in GearTrainSpec.mesh_stiffness_estimate.
 DEFAULT_SOLIMP: tuple[float, float, float, float, float] = (0.9, 0.95, 0.001, 0.5, 2.0)
@@ -126,10 +128,10 @@ class GearTrainSpec:
                 "geometry.contact_solimp must be 5 numbers with 0 < dmin <= dmax < 1, "
                 f"got {self.contact_solimp}"
             )
-        if self.load_teeth % 4 != 0:
+        if self.load_teeth % N_MOTORS != 0:
             # Four pinions 90° apart sit mid-gap together only if 90° is a whole number of pitches.
             raise ValueError(
-                f"geometry.load_teeth must be a multiple of 4, got {self.load_teeth}"
+                f"geometry.load_teeth must be a multiple of {N_MOTORS}, got {self.load_teeth}"
             )
         if self.load_teeth <= self.pinion_teeth:
             raise ValueError(

@@ -70,7 +70,7 @@ import mujoco
 import numpy as np
 import numpy.typing as npt
 
-from mms_twin import LOAD_NAME, MOTOR_NAMES
+from mms_twin.interface import LOAD_NAME, MOTOR_NAMES, N_MOTORS
 from mms_twin.plant.base import LumpedParams
 from mms_twin.plant.geometry import GearTrainSpec
 from mms_twin.plant.mjcf import PINION_BODIES, build_model
@@ -196,13 +196,13 @@ class IdentificationReport:
             f"viscous equivalent under the reversing drive)",
             f"  at constant speed, {self.steady_loss_mesh_torque:.3g} N·m per mesh: " + loss,
             f"coast-down total  = {self.coastdown_damping:.4g} N·m·s/rad "
-            f"(bearings b_m + 4·bearing {lp.load_damping + 4 * self.bearing_motor_damping:.4g})",
+            f"(bearings b_m + 4·bearing {lp.load_damping + N_MOTORS * self.bearing_motor_damping:.4g})",
         ])  # fmt: skip
 
     @property
     def bearing_motor_damping(self) -> float:
         """The bearing part of ``lumped.motor_damping``, N·m·s/rad load-referred (n²·d_motor)."""
-        return self.lumped.motor_damping - max(self.mesh_loss_damping, 0.0) / 4
+        return self.lumped.motor_damping - max(self.mesh_loss_damping, 0.0) / N_MOTORS
 
 
 STATIC_SPEED = 2.0  # rad/s, load side, during the stiffness points (see _static_point)
@@ -375,7 +375,7 @@ def _coastdown(geometry: GearTrainSpec, speed: float, seconds: float) -> float:
     w0 = float(d.qvel[rig.load_v])
     mujoco.mj_step(rig.m, d, nstep=round(seconds / dt))
     w1 = float(d.qvel[rig.load_v])
-    j_total = geometry.load_inertia + 4 * geometry.load_referred_motor_inertia
+    j_total = geometry.load_inertia + N_MOTORS * geometry.load_referred_motor_inertia
     return j_total * math.log(w0 / w1) / seconds
 
 
@@ -504,8 +504,8 @@ def identify(geometry: GearTrainSpec, *, torque_limit: float = 5.0) -> Identific
 
     # Free play, load held (collision geometry, bisection).
     rig = _Rig(g)
-    plus = [_touch_angle(rig, i, +1.0) for i in range(4)]
-    minus = [_touch_angle(rig, i, -1.0) for i in range(4)]
+    plus = [_touch_angle(rig, i, +1.0) for i in range(N_MOTORS)]
+    minus = [_touch_angle(rig, i, -1.0) for i in range(N_MOTORS)]
     free_play = tuple(p + q for p, q in zip(plus, minus, strict=True))
     centre = tuple(0.5 * (p - q) for p, q in zip(plus, minus, strict=True))
 
@@ -557,7 +557,7 @@ def identify(geometry: GearTrainSpec, *, torque_limit: float = 5.0) -> Identific
         mesh_stiffness=k,
         mesh_damping=c,
         backlash_half_width=0.5 * float(np.mean(free_play)),
-        motor_damping=b_i + max(loss_damping, 0.0) / 4,
+        motor_damping=b_i + max(loss_damping, 0.0) / N_MOTORS,
         load_damping=b_m,
     )
     geometry_dict = dataclasses.asdict(g)

@@ -45,7 +45,7 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
-from mms_twin.control.base import N_MOTORS, Measurement
+from mms_twin.interface import N_MOTORS, Measurement
 from mms_twin.plant.base import LumpedParams, PlantDivergedError, PlantState
 from mms_twin.plant.disturbance import Disturbance, DisturbanceSpec
 from mms_twin.plant.friction import (
@@ -134,7 +134,7 @@ def _advance(
         th_m = x[4]
         w_m = x[9]
         total = 0.0
-        for i in range(4):
+        for i in range(N_MOTORS):
             w_i = x[5 + i]
             t = _mesh_torque(x[i] - th_m, w_i - w_m, k, c, alpha, unilateral)
             total += t
@@ -145,7 +145,7 @@ def _advance(
         x[9] = w_m + dt * inv_jm * (total + load_torque - tf - b_m * w_m)
         for j in range(5):
             x[j] += dt * x[5 + j]
-    for i in range(4):
+    for i in range(N_MOTORS):
         mesh_out[i] = _mesh_torque(x[i] - x[4], x[5 + i] - x[9], k, c, alpha, unilateral)
     for j in range(5):
         if not (math.isfinite(x[j]) and abs(x[5 + j]) < max_speed):
@@ -270,7 +270,7 @@ class LumpedPlant:
             raise RuntimeError("LumpedPlant.reset(rng) must be called before step()")
         tau = np.asarray(motor_torque, dtype=np.float64)
         if tau.shape != (N_MOTORS,):
-            raise ValueError(f"motor_torque must have shape (4,), got {tau.shape}")
+            raise ValueError(f"motor_torque must have shape ({N_MOTORS},), got {tau.shape}")
         lim = self.torque_limit
         np.minimum(np.maximum(tau, -lim), lim, out=self._applied)
         load_dist, motor_dist = self._disturbance.torques(self._time)

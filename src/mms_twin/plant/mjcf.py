@@ -29,7 +29,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from mms_twin import LOAD_NAME, MOTOR_NAMES
+from mms_twin.interface import LOAD_NAME, MOTOR_NAMES
 from mms_twin.plant.geometry import GearTrainSpec
 
 DEFAULT_MODEL_PATH: Path = Path(__file__).resolve().parents[3] / "models" / "mms4.xml"

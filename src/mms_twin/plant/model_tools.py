@@ -12,7 +12,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from mms_twin import LOAD_NAME, MOTOR_NAMES
+from mms_twin.interface import LOAD_NAME, MOTOR_NAMES, N_MOTORS
 from mms_twin.plant.geometry import GearTrainSpec
 from mms_twin.plant.mjcf import DEFAULT_MODEL_PATH, build_model, to_xml
 
@@ -127,7 +127,7 @@ def bare_physics_rate(
     elapsed = 0.0
     for k in range(n_blocks):
         t = k * block * g.physics_timestep
-        data.ctrl[act] = torque * np.sign(np.sin(2 * math.pi * freqs * t + np.arange(4) * 0.7) + 1e-12)
+        data.ctrl[act] = torque * np.sign(np.sin(2 * math.pi * freqs * t + np.arange(N_MOTORS) * 0.7) + 1e-12)
         start = time.perf_counter()
         mujoco.mj_step(model, data, nstep=block)
         elapsed += time.perf_counter() - start

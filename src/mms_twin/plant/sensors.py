@@ -21,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import ConfigDict
 
-from mms_twin.control.base import N_MOTORS, Measurement
+from mms_twin.interface import N_MOTORS, Measurement
 
 TWO_PI = 2.0 * math.pi
 

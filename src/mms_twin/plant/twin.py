@@ -41,8 +41,8 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
-from mms_twin import LOAD_NAME, MOTOR_NAMES
-from mms_twin.control.base import N_MOTORS, Measurement
+from mms_twin.interface import LOAD_NAME, MOTOR_NAMES
+from mms_twin.interface import N_MOTORS, Measurement
 from mms_twin.plant.base import PlantDivergedError, PlantState
 from mms_twin.plant.disturbance import Disturbance, DisturbanceSpec
 from mms_twin.plant.friction import FrictionSpec, explicit_timestep_limit, friction_kernel, pack

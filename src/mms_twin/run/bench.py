@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mms_twin.interface import N_MOTORS
 from mms_twin.run.build import build_controller, make_plant, seeds
 from mms_twin.run.loop import Signals, run_loop
 from mms_twin.run.runner import sample_signals
@@ -37,7 +38,7 @@ def _open_loop_period(scenario: Scenario) -> float:
     plant = make_plant(scenario)
     n = scenario.n_ticks
     t = np.arange(n) * scenario.control_period
-    torques = [np.full(4, v) for v in 0.3 * scenario.plant.torque_limit * np.sign(np.sin(2 * np.pi * 2.0 * t))]
+    torques = [np.full(N_MOTORS, v) for v in 0.3 * scenario.plant.torque_limit * np.sign(np.sin(2 * np.pi * 2.0 * t))]
     best = np.inf
     for _ in range(REPEATS):
         plant.reset(np.random.default_rng(0))

@@ -27,8 +27,8 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import ConfigDict
 
-from mms_twin import MOTOR_NAMES
-from mms_twin.control.base import Measurement
+from mms_twin.interface import MOTOR_NAMES
+from mms_twin.interface import Measurement
 
 _FORBID = ConfigDict(extra="forbid")
 SENSOR_NAMES = ("load", *MOTOR_NAMES)

@@ -17,7 +17,8 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-from mms_twin.control.base import Controller, Reference
+from mms_twin.control.base import Controller
+from mms_twin.interface import N_MOTORS, Reference
 from mms_twin.io.trace import TraceBuffer, standard_columns
 from mms_twin.plant.base import Plant, PlantDivergedError
 from mms_twin.run.faults import FaultSchedule
@@ -109,7 +110,7 @@ def run_loop(
     i_time, i_load, i_load_vel, i_ref, i_ref_vel, i_err, i_env, i_pen = scalar
 
     def group(fmt: str) -> npt.NDArray[np.intp]:
-        return np.array([col[fmt.format(i)] for i in range(1, 5)])
+        return np.array([col[fmt.format(i)] for i in range(1, N_MOTORS + 1)])
 
     i_motor_angle, i_motor_velocity = group("motor{}_angle"), group("motor{}_velocity")
     i_motor_torque, i_motor_bias = group("motor{}_torque"), group("motor{}_bias")
