@@ -55,7 +55,8 @@ def test_unknown_name_lists_the_valid_ones():
     with pytest.raises(ValueError) as err:
         params_type("lqr")
     assert str(err.value) == (
-        "unknown controller 'lqr'; expected one of pid, dsc-fof, dsc-chd, dsc-chd-cbias, proposed"
+        "unknown controller 'lqr'; expected one of pid, dsc-fof, dsc-chd, dsc-chd-cbias, proposed "
+        "or a plugin as module:attr"
     )
     with pytest.raises(ValueError):
         make_controller("lqr", None, design=DESIGN, control_period=1e-3,

@@ -53,7 +53,7 @@ def test_an_unknown_key_in_a_controller_table_is_an_error():
 @pytest.mark.parametrize(
     ("data", "message"),
     [
-        ({"controller": "lqr"}, r"x.toml: controller: must be one of pid, .*got 'lqr'"),
+        ({"controller": "lqr"}, r"x.toml: controller: unknown controller 'lqr'; expected one of pid, .* or a plugin as module:attr"),
         ({"duration": -1.0}, r"x.toml: duration: Input should be greater than 0"),
         ({"control_period": 1.3e-3}, r"x.toml: control_period=0.0013 s must be a whole multiple of plant.geometry.physics_timestep"),
         ({"reference": {"kind": "square"}}, r"x.toml: reference: unknown kind"),

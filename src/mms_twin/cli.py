@@ -23,14 +23,17 @@ def _fail(message: str, code: int = EXIT_INVALID) -> int:
 
 
 def _unknown_controllers(names: Sequence[str]) -> str:
-    """'' if every name is a registered controller, else the one-line reason."""
-    from mms_twin.control.registry import CONTROLLER_NAMES
+    """'' if every name resolves to a controller (built-in, plugin ``module:attr``, entry point),
+    else the one-line reason (a plugin that will not import says so, without a traceback)."""
+    from mms_twin.control.registry import ControllerError, available_controllers, resolve
 
     if not names:
-        return f"expected one or more of {', '.join(CONTROLLER_NAMES)}, got none"
-    unknown = [n for n in names if n not in CONTROLLER_NAMES]
-    if unknown:
-        return f"must be among {', '.join(CONTROLLER_NAMES)}, got {', '.join(map(repr, unknown))}"
+        return f"expected one or more of {', '.join(available_controllers())} or module:attr, got none"
+    for name in names:
+        try:
+            resolve(name)
+        except ControllerError as err:
+            return str(err)
     return ""
 
 
@@ -247,11 +250,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    from mms_twin.control.registry import ControllerError
     from mms_twin.run.scenario import ScenarioError
 
     try:
         return args.func(args, argv)
-    except ScenarioError as err:
+    except (ScenarioError, ControllerError) as err:
         return _fail(str(err))
     except FileNotFoundError as err:
         return _fail(f"{err.filename}: no such file")

@@ -3,7 +3,7 @@
 ``control.base`` holds the interface (:class:`Measurement`, :class:`Reference`,
 :class:`ControlOutput`, :class:`DesignModel`, :class:`Controller`); each block of the method
 (CHD, WESN, PPF, bias torque) is a module of its own; :func:`make_controller` looks controllers
-up by name.
+up by name in the open registry (built-ins, ``module:attr`` plugins, entry points).
 """
 
 from __future__ import annotations
@@ -15,6 +15,9 @@ from typing import Any
 # controllers (numba) first.
 _EXPORTS = {
     "CONTROLLER_NAMES": "registry",
+    "ControllerError": "registry",
+    "available_controllers": "registry",
+    "register_controller": "registry",
     "make_controller": "registry",
     "params_type": "registry",
     "resolve_params": "registry",

@@ -480,8 +480,58 @@ def make_dsc(
     )
 
 
+
+@dataclasses.dataclass(frozen=True)
+class DSCFactory:
+    """Registry factory of one DSC variant (:mod:`mms_twin.control.registry`): called as
+    ``factory(design=..., control_period=..., rng=..., params=...)`` like any plugin.
+
+    Attributes
+    ----------
+    name : str
+        Registry name given to the controllers it builds.
+    Params : type
+        The parameter dataclass ``[controllers.<name>]`` validates into; which sub-tables it has
+        (``fof``/``chd``, ``bias``) decides the parts (see :func:`make_dsc`).
+    """
+
+    name: str
+    Params: type[DSCParams]
+
+    def __call__(
+        self,
+        *,
+        design: DesignModel,
+        control_period: float,
+        rng: np.random.Generator,
+        params: DSCParams | None = None,
+    ) -> DynamicSurfaceController:
+        """Build the variant with ``params`` (default: :attr:`Params` defaults)."""
+        return make_dsc(
+            self.name,
+            self.Params() if params is None else params,
+            design=design,
+            control_period=control_period,
+            rng=rng,
+        )
+
+
+DSC_FOF = DSCFactory("dsc-fof", DSCFOFParams)
+"""§4 chain with first-order filters, WESN, no bias."""
+DSC_CHD = DSCFactory("dsc-chd", DSCCHDParams)
+"""§4 chain with the CHD, WESN, no bias."""
+DSC_CHD_CBIAS = DSCFactory("dsc-chd-cbias", DSCCHDConstantBiasParams)
+"""``dsc-chd`` with the constant opposed-pair bias."""
+PROPOSED = DSCFactory("proposed", ProposedParams)
+"""``dsc-chd`` with the adaptive switching PPF bias (docs/method.md §5)."""
+
 __all__ = [
+    "DSC_CHD",
+    "DSC_CHD_CBIAS",
+    "DSC_FOF",
+    "PROPOSED",
     "SIGNAL_NAMES",
+    "DSCFactory",
     "DSCCHDConstantBiasParams",
     "DSCCHDParams",
     "DSCFOFParams",

@@ -86,19 +86,34 @@ SIGNAL_NAMES: tuple[str, ...] = (
 class PIDController:
     """One PID on the load error; every motor gets U/4 (module notes).
 
+    The class is its own registry factory (:mod:`mms_twin.control.registry`): it is called as
+    ``PIDController(design=..., control_period=..., rng=..., params=...)`` like any plugin, and
+    :attr:`Params` is the type ``[controllers.pid]`` validates into.
+
     Parameters
     ----------
-    params : PIDParams
-        Gains.
+    params : PIDParams, optional
+        Gains (default: :class:`PIDParams` defaults).
     design : DesignModel
         Gear ratio, inertias (for the optional feedforward) and torque limit.
     control_period : float
         T, s, > 0.
+    rng : numpy.random.Generator, optional
+        Unused (the PID draws nothing); accepted for the factory contract.
     """
 
     name = "pid"
+    Params = PIDParams
 
-    def __init__(self, params: PIDParams, *, design: DesignModel, control_period: float) -> None:
+    def __init__(
+        self,
+        params: PIDParams | None = None,
+        *,
+        design: DesignModel,
+        control_period: float,
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        params = PIDParams() if params is None else params
         if not control_period > 0:
             raise ValueError(f"control_period must be > 0, got {control_period}")
         self.params = params

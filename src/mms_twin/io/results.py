@@ -34,6 +34,7 @@ __all__ = [
     "read_summary",
     "read_trace",
     "to_json_compatible",
+    "trace_table",
     "versions",
     "write_json",
     "write_results",
@@ -115,6 +116,22 @@ def write_json(path: str | os.PathLike[str], data: Any) -> Path:
     return Path(path)
 
 
+def trace_table(trace: Mapping[str, npt.ArrayLike]) -> pa.Table:
+    """Trace columns as the Arrow table :func:`write_trace` writes (float64, order as given).
+
+    Parameters
+    ----------
+    trace : mapping str -> array_like, each shape (n,)
+        Columns in schema order (e.g. ``TraceBuffer.as_dict()``); all the same length.
+    """
+    arrays = {name: np.asarray(col, dtype=np.float64) for name, col in trace.items()}
+    lengths = {a.shape for a in arrays.values()}
+    if len(lengths) > 1 or any(len(s) != 1 for s in lengths):
+        shapes = {name: a.shape for name, a in arrays.items()}
+        raise ValueError(f"trace columns must be 1-D and of equal length, got shapes {shapes}")
+    return pa.table({name: pa.array(a, type=pa.float64()) for name, a in arrays.items()})
+
+
 def write_trace(path: str | os.PathLike[str], trace: Mapping[str, npt.ArrayLike]) -> Path:
     """Write trace columns as Parquet, float64, column order as given, atomically.
 
@@ -125,12 +142,7 @@ def write_trace(path: str | os.PathLike[str], trace: Mapping[str, npt.ArrayLike]
     trace : mapping str -> array_like, each shape (n,)
         Columns in schema order (e.g. ``TraceBuffer.as_dict()``); all the same length.
     """
-    arrays = {name: np.asarray(col, dtype=np.float64) for name, col in trace.items()}
-    lengths = {a.shape for a in arrays.values()}
-    if len(lengths) > 1 or any(len(s) != 1 for s in lengths):
-        shapes = {name: a.shape for name, a in arrays.items()}
-        raise ValueError(f"trace columns must be 1-D and of equal length, got shapes {shapes}")
-    table = pa.table({name: pa.array(a, type=pa.float64()) for name, a in arrays.items()})
+    table = trace_table(trace)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
     return Path(path)

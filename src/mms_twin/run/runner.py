@@ -1,5 +1,7 @@
 """One scenario run end to end: build, loop, metrics, result files, recording.
 
+:func:`execute` is the one closed-loop run behind both ``mms-twin run`` (:func:`run_scenario`,
+which adds the files and the exit code) and the Python API's :func:`mms_twin.simulate`.
 :func:`run_scenario` is what ``mms-twin run`` calls. It writes ``summary.json``,
 ``trace.parquet`` and ``recording.rrd`` into the output directory (docs/contracts.md), keeps
 what was recorded when the plant diverges, and returns a :class:`RunOutcome` whose ``exit_code``
@@ -13,11 +15,13 @@ import dataclasses
 import os
 import shlex
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from mms_twin.control.base import Controller, DesignModel
 from mms_twin.io.metrics import compute_metrics
 from mms_twin.io.results import versions, write_json, write_results
 from mms_twin.run.build import build_controller, design_model, make_plant, seeds
@@ -78,39 +82,96 @@ def _bound_checks(scenario: Scenario, metrics: dict[str, float]) -> dict[str, di
     }
 
 
-def run_scenario(
+ControllerBuilder = Callable[[DesignModel, np.random.Generator], Controller]
+"""Builds the run's controller from the design model and the controller's generator."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Execution:
+    """What :func:`execute` returns: one closed-loop run, nothing written yet.
+
+    Attributes
+    ----------
+    summary : dict
+        The summary ``summary.json`` holds (metrics, checks, resolved scenario, versions).
+    trace : dict str -> ndarray
+        One row per completed tick, the ``trace.parquet`` columns in schema order.
+    termination : Termination
+        How the loop ended.
+    checks_ok : bool
+        Envelope and every ``[check]`` bound held over a completed run.
+    """
+
+    summary: dict[str, Any]
+    trace: dict[str, np.ndarray]
+    termination: Termination
+    checks_ok: bool
+
+
+def execute(
     scenario: Scenario,
     *,
-    out_dir: str | Path,
+    build: ControllerBuilder | None = None,
+    controller_label: str | None = None,
+    out_dir: Path | None = None,
+    recording: bool | None = None,
     spawn: bool = False,
     connect_url: str | None = None,
-    check: bool = False,
     quiet: bool = False,
     command: str | None = None,
-) -> RunOutcome:
-    """Run ``scenario`` and write its result files into ``out_dir`` (created if needed)."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+) -> Execution:
+    """Build the plant and the controller, run the closed loop, compute metrics and the summary.
+
+    The one code path of ``mms-twin run`` (:func:`run_scenario`) and of :func:`mms_twin.simulate`;
+    it writes only ``recording.rrd`` (streamed while the loop runs), never the summary or trace.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The run.
+    build : callable, optional
+        ``build(design, rng)`` returns the controller; default: the scenario's ``controller``
+        through the registry with its ``[controllers.<name>]`` table.
+    controller_label : str, optional
+        What the summary calls the controller (default ``scenario.controller``).
+    out_dir : Path, optional
+        Where ``recording.rrd`` goes and what the summary's ``command`` and ``files`` refer to;
+        None: no recording file, ``files`` all None.
+    recording : bool, optional
+        Write ``recording.rrd`` (needs ``out_dir``); default ``scenario.outputs.recording``.
+    spawn, connect_url
+        Stream live to a new or a running Rerun viewer.
+    quiet : bool
+        No progress bar.
+    command : str, optional
+        The command line recorded in the summary.
+    """
     plant_rng, controller_rng = seeds(scenario)
     plant = make_plant(scenario)
     design = design_model(scenario)
-    controller = build_controller(scenario, rng=controller_rng)
+    if build is None:
+        controller = build_controller(scenario, rng=controller_rng)
+    else:
+        controller = build(design, controller_rng)
+    label = controller_label or scenario.controller
     signals = sample_signals(scenario)
+    record = (scenario.outputs.recording if recording is None else recording) and out_dir is not None
+    write_trace = scenario.outputs.trace and out_dir is not None
 
     sink = None
-    if scenario.outputs.recording or spawn or connect_url:
+    if record or spawn or connect_url:
         from mms_twin.io.rerun_sink import RerunSink  # rerun import is slow: only when used
 
         sink = RerunSink(
-            recording_path=out_dir / "recording.rrd" if scenario.outputs.recording else None,
+            recording_path=out_dir / "recording.rrd" if record and out_dir is not None else None,
             spawn=spawn,
             connect_url=connect_url,
             backlash_half_width=design.backlash_half_width,
             model=_view_model(plant, scenario),
             display_rate=scenario.outputs.display_rate,
-            recording_id=f"{scenario.name}-{scenario.controller}-seed{scenario.seed}",
+            recording_id=f"{scenario.name}-{label}-seed{scenario.seed}",
         )
-    progress = Progress(scenario.duration, label=f"{scenario.name}:{scenario.controller}", quiet=quiet)
+    progress = Progress(scenario.duration, label=f"{scenario.name}:{label}", quiet=quiet)
 
     def on_chunk(trace, start: int, stop: int) -> None:
         if sink is not None:
@@ -141,9 +202,20 @@ def run_scenario(
     bound_checks = _bound_checks(scenario, metrics)
     checks_ok = envelope_ok and all(c["ok"] for c in bound_checks.values())
     sim_time = result.ticks * scenario.control_period
+    if out_dir is not None:
+        files = {
+            "summary": "summary.json",
+            "trace": "trace.parquet" if write_trace else None,
+            "recording": "recording.rrd" if record else None,
+        }
+        # how to regenerate this run: the given command line, else re-run the resolved scenario
+        command = command or (f"mms-twin run {shlex.quote(str(out_dir / 'summary.json'))} "
+                              f"--out {shlex.quote(str(out_dir))}")
+    else:
+        files = {"summary": None, "trace": None, "recording": None}
     summary: dict[str, Any] = {
         "scenario_name": scenario.name,
-        "controller": scenario.controller,
+        "controller": label,
         "seed": scenario.seed,
         "plant": scenario.plant.kind,
         "termination": result.termination.value,
@@ -158,27 +230,49 @@ def run_scenario(
         "physics_timestep": plant.physics_timestep,
         "control_period": scenario.control_period,
         "design": dataclasses.asdict(design),
-        "files": {
-            "summary": "summary.json",
-            "trace": "trace.parquet" if scenario.outputs.trace else None,
-            "recording": "recording.rrd" if scenario.outputs.recording else None,
-        },
-        # how to regenerate this run: the given command line, else re-run the resolved scenario
-        "command": command or f"mms-twin run {shlex.quote(str(out_dir / 'summary.json'))} "
-        f"--out {shlex.quote(str(out_dir))}",
+        "files": files,
+        "command": command,
         "versions": versions(),
         "scenario": scenario.resolved(),
     }
-    if scenario.outputs.trace:
+    return Execution(summary=summary, trace=trace, termination=result.termination, checks_ok=checks_ok)
+
+
+def run_scenario(
+    scenario: Scenario,
+    *,
+    out_dir: str | Path,
+    spawn: bool = False,
+    connect_url: str | None = None,
+    check: bool = False,
+    quiet: bool = False,
+    command: str | None = None,
+    build: ControllerBuilder | None = None,
+    controller_label: str | None = None,
+    recording: bool | None = None,
+) -> RunOutcome:
+    """Run ``scenario`` and write its result files into ``out_dir`` (created if needed).
+
+    ``build``, ``controller_label`` and ``recording`` pass through to :func:`execute` (the
+    Python API's controller objects; a recording forced on or off).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    run = execute(
+        scenario, build=build, controller_label=controller_label, out_dir=out_dir,
+        recording=recording, spawn=spawn, connect_url=connect_url, quiet=quiet, command=command,
+    )
+    summary, trace = run.summary, run.trace
+    if summary["files"]["trace"]:
         write_results(out_dir, summary=summary, trace=trace)
     else:
         write_json(out_dir / "summary.json", summary)
 
-    if result.termination is Termination.DIVERGED:
+    if run.termination is Termination.DIVERGED:
         code = EXIT_DIVERGED
-    elif result.termination is Termination.INTERRUPTED:
+    elif run.termination is Termination.INTERRUPTED:
         code = EXIT_INTERRUPTED
-    elif check and not checks_ok:
+    elif check and not run.checks_ok:
         code = EXIT_ENVELOPE
     else:
         code = EXIT_OK

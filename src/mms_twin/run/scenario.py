@@ -26,7 +26,7 @@ import numpy.typing as npt
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field
 
-from mms_twin.control.registry import CONTROLLER_NAMES, params_type
+from mms_twin.control import registry
 from mms_twin.plant.disturbance import DisturbanceSpec
 from mms_twin.plant.friction import FrictionSpec
 from mms_twin.plant.geometry import GearTrainSpec
@@ -147,7 +147,8 @@ class Scenario(BaseModel):
     seed: int = Field(0, ge=0, description="master seed: sensor noise, disturbance phases and "
                       "reservoirs all derive from it")
     controller: str = Field("proposed", description="controller that runs: pid, dsc-fof, dsc-chd, "
-                            "dsc-chd-cbias or proposed")
+                            "dsc-chd-cbias, proposed, an installed entry point of the group "
+                            "mms_twin.controllers, or a plugin factory as module:attr")
     plant: PlantConfig = PlantConfig()
     design: DesignConfig = DesignConfig()
     reference: Annotated[ReferenceSpec, Field(discriminator="kind")] = Field(
@@ -162,22 +163,24 @@ class Scenario(BaseModel):
     @pydantic.field_validator("controller")
     @classmethod
     def _known_controller(cls, name: str) -> str:
-        if name not in CONTROLLER_NAMES:
-            raise ValueError(f"must be one of {', '.join(CONTROLLER_NAMES)}, got {name!r}")
+        try:
+            registry.resolve(name)
+        except registry.ControllerError as err:
+            raise ValueError(_controller_reason(name, str(err))) from None
         return name
 
     @pydantic.field_validator("controllers")
     @classmethod
     def _valid_controller_tables(cls, tables: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
         for name, table in tables.items():
-            if name not in CONTROLLER_NAMES:
-                raise ValueError(
-                    f"unknown controller table {name!r}; expected one of {', '.join(CONTROLLER_NAMES)}"
-                )
             try:
-                pydantic.TypeAdapter(params_type(name)).validate_python(table)
-            except pydantic.ValidationError as err:
-                first = err.errors()[0]
+                registry.resolve(name)
+            except registry.ControllerError as err:
+                raise ValueError(f"{name}: {_controller_reason(name, str(err))}") from None
+            try:
+                registry.resolve_params(name, table)
+            except registry.ControllerError as err:
+                first = err.errors[0] if err.errors else {"loc": (), "msg": str(err), "type": "value_error"}
                 loc = ".".join(str(p) for p in (name, *first["loc"]))
                 raise ValueError(f"{loc}: {_friendly(first)}") from None
         return tables
@@ -194,6 +197,11 @@ class Scenario(BaseModel):
         ticks = self.duration / self.control_period
         if ticks < 2:
             raise ValueError(f"duration={self.duration} s must cover at least two control periods")
+        if self.controller not in self.controllers:  # its table was checked with the others
+            try:  # a plugin's Params may have fields without defaults
+                registry.resolve_params(self.controller, {})
+            except registry.ControllerError as err:
+                raise ValueError(str(err)) from None
         return self
 
     # --- derived -----------------------------------------------------------------------------
@@ -204,9 +212,10 @@ class Scenario(BaseModel):
         return int(math.floor(self.duration / self.control_period + 1e-9))
 
     def controller_params(self, name: str | None = None) -> object:
-        """The validated parameter dataclass of controller ``name`` (default: the scenario's)."""
+        """The validated ``Params`` dataclass of controller ``name`` (default: the scenario's);
+        None for a plugin factory without ``Params``."""
         name = name or self.controller
-        return pydantic.TypeAdapter(params_type(name)).validate_python(self.controllers.get(name, {}))
+        return registry.resolve_params(name, self.controllers.get(name, {}))
 
     def with_controller(self, name: str) -> Scenario:
         """The same scenario run by another controller (its table in ``controllers`` applies)."""
@@ -215,11 +224,17 @@ class Scenario(BaseModel):
     def resolved(self) -> dict[str, Any]:
         """Every value the run uses, defaults filled in (JSON-ready); written to summary.json."""
         data = self.model_dump(mode="json")
+        params = {name: self.controller_params(name) for name in sorted(set(self.controllers) | {self.controller})}
         data["controllers"] = {
-            name: json.loads(json.dumps(dataclasses.asdict(self.controller_params(name))))
-            for name in sorted(set(self.controllers) | {self.controller})
+            name: {} if p is None else json.loads(json.dumps(dataclasses.asdict(p)))
+            for name, p in params.items()
         }
         return data
+
+
+def _controller_reason(name: str, message: str) -> str:
+    """The registry's one-line reason without its leading ``controller 'name': ``."""
+    return message.removeprefix(f"controller {name!r}: ")
 
 
 def _clean(msg: str) -> str:
@@ -262,8 +277,15 @@ def parse_scenario(data: Mapping[str, Any], *, source: str = "<scenario>") -> Sc
         raise ScenarioError(source, field, msg) from None
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read a scenario TOML file (or a ``summary.json`` holding a resolved scenario)."""
+def read_scenario_data(path: str | Path) -> dict[str, Any]:
+    """The raw mapping of a scenario TOML file (``name`` defaulted to the file's stem) or of the
+    resolved scenario in a ``summary.json``, before validation.
+
+    Raises
+    ------
+    ScenarioError
+        Missing file, invalid TOML/JSON, or a JSON file without ``scenario``.
+    """
     path = Path(path)
     source = str(path)
     if not path.is_file():
@@ -274,13 +296,17 @@ def load_scenario(path: str | Path) -> Scenario:
             data = json.loads(text)
         except json.JSONDecodeError as err:
             raise ScenarioError(source, "", f"not valid JSON ({err})") from None
-        if "scenario" not in data:
+        if not isinstance(data, dict) or "scenario" not in data:
             raise ScenarioError(source, "scenario", "a summary.json must hold the resolved scenario")
-        data = data["scenario"]
-    else:
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as err:
-            raise ScenarioError(source, "", f"not valid TOML ({err})") from None
-        data.setdefault("name", path.stem)
-    return parse_scenario(data, source=source)
+        return dict(data["scenario"])
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(source, "", f"not valid TOML ({err})") from None
+    data.setdefault("name", path.stem)
+    return data
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read a scenario TOML file (or a ``summary.json`` holding a resolved scenario)."""
+    return parse_scenario(read_scenario_data(path), source=str(path))
