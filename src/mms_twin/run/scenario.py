@@ -262,7 +262,7 @@ def _format_error(err: pydantic.ValidationError) -> tuple[str, str]:
     loc = [str(p) for p in first["loc"] if str(p) not in _UNION_TAGS]
     msg = _friendly(first)
     field = ".".join(loc)
-    if ": " in msg and msg.split(": ", 1)[0].count(".") >= 1 and field == "controllers":
+    if ": " in msg and field == "controllers":
         field, msg = msg.split(": ", 1)  # nested controller table errors carry their own path
         field = f"controllers.{field}"
     return field, msg
