@@ -19,7 +19,8 @@ imported on first use, so ``import mms_twin`` itself loads nothing (no numpy, no
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING, Any
+
+TYPE_CHECKING = False  # ``typing`` itself costs more to import than this whole module
 
 __version__ = "0.1.0"
 
@@ -39,6 +40,8 @@ _EXPORTS: dict[str, str] = {
 }
 
 if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
+    from typing import Any
+
     from mms_twin.control.base import Controller, DesignModel
     from mms_twin.interface import (
         LOAD_NAME,
@@ -61,6 +64,61 @@ def __getattr__(name: str) -> Any:
 
 def __dir__() -> list[str]:
     return sorted([*globals(), *_EXPORTS])
+
+
+# --- Gymnasium: register "mms_twin/MMSTwin-v0" without importing gymnasium ourselves -----------
+
+GYM_ENV_ID = "mms_twin/MMSTwin-v0"
+_GYM_ENTRY_POINT = "mms_twin.run.gym_env:MMSTwinEnv"
+
+
+def _register_gym(gymnasium: Any) -> None:
+    """Register the env id with a string entry point (the env module loads on ``make``)."""
+    try:
+        if GYM_ENV_ID not in gymnasium.registry:
+            gymnasium.register(id=GYM_ENV_ID, entry_point=_GYM_ENTRY_POINT)
+    except Exception:  # an incompatible gymnasium must not break ``import mms_twin``
+        pass
+
+
+def _install_gym_hook() -> None:
+    """Register now if gymnasium is imported, else as soon as it is (a one-shot import hook)."""
+    import sys
+
+    if "gymnasium" in sys.modules:
+        _register_gym(sys.modules["gymnasium"])
+        return
+    import importlib.machinery  # (importlib.abc would pull in importlib.resources: kept out)
+
+    class _Loader:
+        def __init__(self, loader: Any) -> None:
+            self._loader = loader
+
+        def __getattr__(self, name: str) -> Any:  # resources, get_code, ... of the real loader
+            return getattr(self._loader, name)
+
+        def create_module(self, spec: Any) -> Any:
+            return self._loader.create_module(spec)
+
+        def exec_module(self, module: Any) -> None:
+            self._loader.exec_module(module)
+            _register_gym(module)
+
+    class _Finder:
+        def find_spec(self, fullname: str, path: Any = None, target: Any = None) -> Any:
+            if fullname != "gymnasium":
+                return None
+            sys.meta_path.remove(self)
+            spec = importlib.machinery.PathFinder.find_spec(fullname, path)
+            if spec is not None and spec.loader is not None:
+                spec.loader = _Loader(spec.loader)
+            return spec
+
+    if not any(type(f).__name__ == "_Finder" and f.__module__ == __name__ for f in sys.meta_path):
+        sys.meta_path.insert(0, _Finder())
+
+
+_install_gym_hook()
 
 
 __all__ = sorted(_EXPORTS)
