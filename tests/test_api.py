@@ -249,3 +249,36 @@ def test_check_raises_with_the_result_when_the_envelope_is_left(tmp_path):
     assert err.value.result.trace.equals(unchecked.trace)
     loose = mms_twin.simulate(mms_twin.load_scenario(_tiny(tmp_path)), "pid", check=True)
     assert loose.envelope_ok and math.isfinite(loose.metrics["rms_error"])
+
+
+def _readme_snippet() -> str:
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    section = text.split("## Your own controller", 1)[1].split("\n## ", 1)[0]
+    return section.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_the_readme_example_runs_as_written(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    code = _readme_snippet()
+    assert "mms_twin.simulate(" in code and len([ln for ln in code.splitlines() if ln.strip()]) <= 25
+    (tmp_path / "scenarios").symlink_to(root / "scenarios")  # the README runs from the checkout
+    env = {**os.environ, "PYTHONPATH": str(root / "src"), "RERUN_ANALYTICS": "0"}
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    termination, envelope_ok, rms, unit = proc.stdout.split()
+    assert (termination, envelope_ok, unit) == ("completed", "True", "rad")
+    out = tmp_path / "runs" / "my-pd"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["controller"] == "MyPD" and summary["sim_time_s"] == pytest.approx(2.0)
+    assert float(rms) == pytest.approx(summary["metrics"]["steady_rms_error"], rel=1e-2)
+    assert 0 < float(rms) < 2e-3, "a PD tracks the sine to within the free play"
+    assert "ctrl.error" in pq.read_table(out / "trace.parquet").column_names
+    assert (out / "recording.rrd").is_file()

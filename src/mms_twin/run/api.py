@@ -147,8 +147,8 @@ class CheckFailed(AssertionError):
 def _importable_name(factory: Callable[..., Any]) -> str | None:
     """``module:qualname`` if importing it gives ``factory`` back (then it is a plugin name)."""
     module, qualname = getattr(factory, "__module__", None), getattr(factory, "__qualname__", None)
-    if not module or not qualname or "<" in qualname:
-        return None
+    if not module or module == "__main__" or not qualname or "<" in qualname:
+        return None  # a script's or a notebook's own class: not a name another process can load
     try:
         obj: Any = importlib.import_module(module)
         for part in qualname.split("."):
@@ -209,9 +209,10 @@ def simulate(
         ``module:attr``, with its ``[controllers.<name>]`` table. An object satisfying
         :class:`mms_twin.Controller`: used as it is (the loop calls its ``reset()``). A factory
         (class or function) called as ``factory(design=..., control_period=..., rng=...,
-        params=...)``: when importable by ``module:qualname`` (``__main__`` included) it runs
-        as that plugin name, so its ``Params`` come from ``[controllers."module:qualname"]``;
-        otherwise with its ``Params`` defaults.
+        params=...)``: when importable by ``module:qualname`` it runs as that plugin name, so
+        its ``Params`` come from ``[controllers."module:qualname"]`` and the summary re-runs
+        from the CLI; a class of a script or a notebook (``__main__``) or a local one runs
+        under its ``__qualname__`` with its ``Params`` defaults.
     out_dir : path, optional
         Write the files ``mms-twin run`` writes there (``summary.json``, ``trace.parquet`` and,
         as ``[outputs]`` says, ``recording.rrd``). None: write nothing.

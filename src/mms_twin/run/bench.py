@@ -67,6 +67,31 @@ def _closed_loop_period(scenario: Scenario):
     return best, result
 
 
+def _gym_step_period(scenario: Scenario) -> float | None:
+    """Best wall time per ``step`` of the Gymnasium env in residual mode with zero actions (the
+    same plant and ``proposed`` as the closed loop, plus the env's bookkeeping); None without
+    gymnasium."""
+    try:
+        from mms_twin.run.gym_env import MMSTwinEnv
+    except ImportError:
+        return None
+    env = MMSTwinEnv(scenario, residual=True, terminate_outside_envelope=False)
+    zero = np.zeros(N_MOTORS)
+    env.reset(seed=scenario.seed)
+    env.step(zero)  # compiled kernels load on first use
+    best = np.inf
+    for _ in range(REPEATS):
+        env.reset(seed=scenario.seed)
+        steps, done = 0, False
+        start = time.perf_counter()
+        while not done:
+            _, _, terminated, truncated, _ = env.step(zero)
+            done = terminated or truncated
+            steps += 1
+        best = min(best, (time.perf_counter() - start) / steps)
+    return best
+
+
 def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     """Measure and format the figures (one run, same process, same load)."""
     from mms_twin.control.bench import tick_cost
@@ -94,6 +119,7 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         sink.close()
         record_tick = (time.perf_counter() - start) / max(len(trace), 1)
 
+    gym_step = _gym_step_period(_scenario(seconds, "proposed"))
     lumped = _scenario(seconds, controller, kind="lumped")
     lumped_open = _open_loop_period(lumped)
     lumped_closed, _ = _closed_loop_period(lumped)
@@ -107,6 +133,11 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         ("lumped plant, open loop", f"{lumped_open * 1e6:.1f} us/period", f"{period / lumped_open:.1f}x real time"),
         (f"closed loop lumped + {controller}", f"{lumped_closed * 1e6:.1f} us/tick", f"{period / lumped_closed:.1f}x real time"),
     ]
+    if gym_step is None:
+        rows.append(("gym env step, residual proposed", "(gymnasium not installed)", ""))
+    else:
+        rows.append(("gym env step, residual proposed", f"{gym_step * 1e6:.0f} us/step",
+                     f"{period / gym_step:.2f}x real time"))
     width = max(len(r[0]) for r in rows)
     lines = [
         f"mms-twin bench: {seconds:g} s simulated per figure, control period {period * 1e3:g} ms, "
@@ -120,4 +151,6 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         f"  closed loop / twin plant alone:                {closed_period / twin_period:.2f}",
         f"  {controller} tick / twin physics period:        {ctrl_tick / twin_period:.3f}",
     ]
+    if gym_step is not None and controller == "proposed":
+        lines.append(f"  gym env step / closed loop tick (proposed):    {gym_step / closed_period:.2f}")
     return "\n".join(lines)
