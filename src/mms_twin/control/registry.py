@@ -421,8 +421,14 @@ def build_entry(
     ----------
     entry : ControllerEntry
         From :func:`resolve` or :func:`factory_entry`.
-    params, design, control_period, rng
+    params : dataclass instance, mapping or None
         As for :func:`make_controller`.
+    design : DesignModel
+        Nominal plant.
+    control_period : float
+        s, > 0.
+    rng : numpy.random.Generator
+        The controller's randomness.
 
     Raises
     ------
