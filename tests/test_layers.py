@@ -101,7 +101,7 @@ def test_the_package_root_imports_nothing_at_import_time():
             continue
         for name in _imports(node):
             assert not _is_mms(name), f"mms_twin/__init__.py imports {name} at import time"
-    code = "import sys, mms_twin; print(sorted(m for m in ('numpy', 'mujoco', 'pydantic') if m in sys.modules))"
+    code = "import sys, mms_twin; print(sorted(m for m in ('numpy', 'mujoco', 'pydantic', 'gymnasium') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 

@@ -149,6 +149,9 @@ def test_the_built_ins_go_through_the_open_registry():
 
 def test_register_controller_adds_a_name_and_refuses_a_conflict(monkeypatch):
     monkeypatch.syspath_prepend(str(EXAMPLES))
+    # registrations are process-wide: keep this one out of the other tests
+    monkeypatch.setattr(registry, "_registered", dict(registry._registered))
+    monkeypatch.setattr(registry, "_resolved", dict(registry._resolved))
     registry.register_controller("pd-example-test", PLUGIN)
     assert "pd-example-test" in registry.available_controllers()
     assert registry.resolve("pd-example-test").params_type.__name__ == "PDParams"

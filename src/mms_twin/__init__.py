@@ -10,7 +10,8 @@ Rooms, with dependencies pointing one way only::
     cli.py        the ``mms-twin`` command
 
 The stable path for outside code (docs/contracts.md, "Python") is this package itself:
-:func:`load_scenario`, :func:`simulate` and :class:`Result`; the controller interface
+:func:`load_scenario`, :func:`simulate` and :class:`Result` (with :class:`CheckFailed`,
+:class:`ScenarioError`, :class:`ControllerError`, :func:`register_controller`); the controller interface
 :class:`Measurement`, :class:`Reference`, :class:`ControlOutput`, :class:`DesignModel`,
 :class:`Controller`; :data:`N_MOTORS`, :data:`MOTOR_NAMES`, :data:`LOAD_NAME`. Every name is
 imported on first use, so ``import mms_twin`` itself loads nothing (no numpy, no MuJoCo).
@@ -37,12 +38,16 @@ _EXPORTS: dict[str, str] = {
     "simulate": "mms_twin.run.api",
     "Result": "mms_twin.run.api",
     "CheckFailed": "mms_twin.run.api",
+    "register_controller": "mms_twin.control.registry",
+    "ControllerError": "mms_twin.control.registry",
+    "ScenarioError": "mms_twin.run.scenario",
 }
 
 if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
     from typing import Any
 
     from mms_twin.control.base import Controller, DesignModel
+    from mms_twin.control.registry import ControllerError, register_controller
     from mms_twin.interface import (
         LOAD_NAME,
         MOTOR_NAMES,
@@ -52,6 +57,7 @@ if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
         Reference,
     )
     from mms_twin.run.api import CheckFailed, Result, load_scenario, simulate
+    from mms_twin.run.scenario import ScenarioError
 
 
 def __getattr__(name: str) -> Any:

@@ -199,7 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run a scenario headlessly and write its result files")
     p.add_argument("scenario", help="scenario .toml (or a summary.json to re-run)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/<scenario>-<controller>)")
-    p.add_argument("--controller", metavar="NAME", help="override the scenario's controller")
+    p.add_argument("--controller", metavar="NAME",
+                   help="override the scenario's controller: a built-in, an installed entry point "
+                   "or a plugin factory as module:attr")
     live = p.add_mutually_exclusive_group()
     live.add_argument("--spawn", action="store_true", help="open the Rerun viewer and stream live")
     live.add_argument("--connect", metavar="URL", help="stream to a running Rerun viewer (rerun+http://host:9876/proxy)")
@@ -215,7 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compare", help="run one scenario per controller and compare them")
     p.add_argument("scenario")
-    p.add_argument("--controllers", metavar="A,B,...", help="comma-separated names (default: all)")
+    p.add_argument("--controllers", metavar="A,B,...",
+                   help="comma-separated names, plugins as module:attr (default: every built-in)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/<scenario>-compare)")
     p.add_argument("--seeds", type=int, default=1, metavar="N",
                    help="runs per controller, seeds SEED..SEED+N-1 from the scenario's seed; the table shows means")
