@@ -13,6 +13,7 @@ own gets the same metrics, summary, trace, recording and checks::
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import os
 from collections.abc import Callable, Mapping
@@ -33,7 +34,7 @@ __all__ = ["CheckFailed", "Result", "load_scenario", "simulate"]
 
 
 def load_scenario(path_or_dict: str | os.PathLike[str] | Mapping[str, Any] | Scenario,
-                  /, **overrides: Any) -> Scenario:
+                  **overrides: Any) -> Scenario:
     """A validated :class:`~mms_twin.run.scenario.Scenario` from a file or a mapping, with
     overrides applied to the raw data *before* validation (so they are checked like the file).
 
@@ -76,6 +77,7 @@ def load_scenario(path_or_dict: str | os.PathLike[str] | Mapping[str, Any] | Sce
     return parse_scenario(data, source=source)
 
 
+@dataclasses.dataclass(frozen=True, repr=False, eq=False, kw_only=True)
 class Result:
     """One run of :func:`simulate`.
 
@@ -89,12 +91,9 @@ class Result:
         Where the files were written, if anywhere.
     """
 
-    __slots__ = ("out_dir", "summary", "trace")
-
-    def __init__(self, *, summary: dict[str, Any], trace: pa.Table, out_dir: Path | None) -> None:
-        self.summary = summary
-        self.trace = trace
-        self.out_dir = out_dir
+    summary: dict[str, Any]
+    trace: pa.Table
+    out_dir: Path | None = None
 
     @property
     def metrics(self) -> dict[str, Any]:
