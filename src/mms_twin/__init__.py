@@ -94,7 +94,7 @@ def _install_gym_hook() -> None:
     if "gymnasium" in sys.modules:
         _register_gym(sys.modules["gymnasium"])
         return
-    import importlib.machinery  # (importlib.abc would pull in importlib.resources: kept out)
+    # duck-typed finder and loader: importlib.abc would pull in importlib.resources at import
 
     class _Loader:
         def __init__(self, loader: Any) -> None:
@@ -115,7 +115,9 @@ def _install_gym_hook() -> None:
             if fullname != "gymnasium":
                 return None
             sys.meta_path.remove(self)
-            spec = importlib.machinery.PathFinder.find_spec(fullname, path)
+            import importlib.util
+
+            spec = importlib.util.find_spec(fullname)  # every other finder (editable installs too)
             if spec is not None and spec.loader is not None:
                 spec.loader = _Loader(spec.loader)
             return spec
