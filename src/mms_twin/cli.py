@@ -23,14 +23,17 @@ def _fail(message: str, code: int = EXIT_INVALID) -> int:
 
 
 def _unknown_controllers(names: Sequence[str]) -> str:
-    """'' if every name is a registered controller, else the one-line reason."""
-    from mms_twin.control.registry import CONTROLLER_NAMES
+    """'' if every name resolves to a controller (built-in, plugin ``module:attr``, entry point),
+    else the one-line reason (a plugin that will not import says so, without a traceback)."""
+    from mms_twin.control.registry import ControllerError, available_controllers, resolve
 
     if not names:
-        return f"expected one or more of {', '.join(CONTROLLER_NAMES)}, got none"
-    unknown = [n for n in names if n not in CONTROLLER_NAMES]
-    if unknown:
-        return f"must be among {', '.join(CONTROLLER_NAMES)}, got {', '.join(map(repr, unknown))}"
+        return f"expected one or more of {', '.join(available_controllers())} or module:attr, got none"
+    for name in names:
+        try:
+            resolve(name)
+        except ControllerError as err:
+            return str(err)
     return ""
 
 
@@ -220,7 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run a scenario headlessly and write its result files")
     p.add_argument("scenario", help="scenario .toml (or a summary.json to re-run)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/<scenario>-<controller>)")
-    p.add_argument("--controller", metavar="NAME", help="override the scenario's controller")
+    p.add_argument("--controller", metavar="NAME",
+                   help="override the scenario's controller: a built-in, an installed entry point "
+                   "or a plugin factory as module:attr")
     live = p.add_mutually_exclusive_group()
     live.add_argument("--spawn", action="store_true", help="open the Rerun viewer and stream live")
     live.add_argument("--web", action="store_true",
@@ -239,7 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compare", help="run one scenario per controller and compare them")
     p.add_argument("scenario")
-    p.add_argument("--controllers", metavar="A,B,...", help="comma-separated names (default: all)")
+    p.add_argument("--controllers", metavar="A,B,...",
+                   help="comma-separated names, plugins as module:attr (default: every built-in)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/<scenario>-compare)")
     p.add_argument("--seeds", type=int, default=1, metavar="N",
                    help="runs per controller, seeds SEED..SEED+N-1 from the scenario's seed; the table shows means")
@@ -274,11 +280,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    from mms_twin.control.registry import ControllerError
     from mms_twin.run.scenario import ScenarioError
 
     try:
         return args.func(args, argv)
-    except ScenarioError as err:
+    except (ScenarioError, ControllerError) as err:
         return _fail(str(err))
     except FileNotFoundError as err:
         return _fail(f"{err.filename}: no such file")

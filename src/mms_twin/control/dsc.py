@@ -44,7 +44,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import ConfigDict
 
-from mms_twin.control.base import ControlOutput, DesignModel, Measurement, Reference
+from mms_twin.control.base import N_MOTORS, ControlOutput, DesignModel, Measurement, Reference
 from mms_twin.control.bias_torque import (
     AdaptiveBiasParams,
     AdaptiveBiasTorque,
@@ -394,7 +394,7 @@ class DynamicSurfaceController:
         limit = d.torque_limit
         saturated = 0.0
         tau = [0.0, 0.0, 0.0, 0.0]
-        for i in range(4):
+        for i in range(N_MOTORS):
             u = v
             if omega is not None:
                 u += omega[i]
@@ -407,7 +407,7 @@ class DynamicSurfaceController:
                 t, saturated = -limit, 1.0
             tau[i] = t
         bias_motor = (
-            np.zeros(4) if omega is None else np.array([w * inv_n for w in omega])
+            np.zeros(N_MOTORS) if omega is None else np.array([w * inv_n for w in omega])
         )
         values = (
             e1, e2, e3, e4,
@@ -480,8 +480,58 @@ def make_dsc(
     )
 
 
+
+@dataclasses.dataclass(frozen=True)
+class DSCFactory:
+    """Registry factory of one DSC variant (:mod:`mms_twin.control.registry`): called as
+    ``factory(design=..., control_period=..., rng=..., params=...)`` like any plugin.
+
+    Attributes
+    ----------
+    name : str
+        Registry name given to the controllers it builds.
+    Params : type
+        The parameter dataclass ``[controllers.<name>]`` validates into; which sub-tables it has
+        (``fof``/``chd``, ``bias``) decides the parts (see :func:`make_dsc`).
+    """
+
+    name: str
+    Params: type[DSCParams]
+
+    def __call__(
+        self,
+        *,
+        design: DesignModel,
+        control_period: float,
+        rng: np.random.Generator,
+        params: DSCParams | None = None,
+    ) -> DynamicSurfaceController:
+        """Build the variant with ``params`` (default: :attr:`Params` defaults)."""
+        return make_dsc(
+            self.name,
+            self.Params() if params is None else params,
+            design=design,
+            control_period=control_period,
+            rng=rng,
+        )
+
+
+DSC_FOF = DSCFactory("dsc-fof", DSCFOFParams)
+"""§4 chain with first-order filters, WESN, no bias."""
+DSC_CHD = DSCFactory("dsc-chd", DSCCHDParams)
+"""§4 chain with the CHD, WESN, no bias."""
+DSC_CHD_CBIAS = DSCFactory("dsc-chd-cbias", DSCCHDConstantBiasParams)
+"""``dsc-chd`` with the constant opposed-pair bias."""
+PROPOSED = DSCFactory("proposed", ProposedParams)
+"""``dsc-chd`` with the adaptive switching PPF bias (docs/method.md §5)."""
+
 __all__ = [
+    "DSC_CHD",
+    "DSC_CHD_CBIAS",
+    "DSC_FOF",
+    "PROPOSED",
     "SIGNAL_NAMES",
+    "DSCFactory",
     "DSCCHDConstantBiasParams",
     "DSCCHDParams",
     "DSCFOFParams",

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from mms_twin.data import DEFAULT_SCENARIO
+from mms_twin.interface import N_MOTORS
 from mms_twin.run.build import build_controller, design_model, make_plant, seeds
 from mms_twin.run.loop import Signals, run_loop
 from mms_twin.run.runner import sample_signals
@@ -40,7 +41,7 @@ def _open_loop_period(scenario: Scenario) -> float:
     plant = make_plant(scenario)
     n = scenario.n_ticks
     t = np.arange(n) * scenario.control_period
-    torques = [np.full(4, v) for v in 0.3 * scenario.plant.torque_limit * np.sign(np.sin(2 * np.pi * 2.0 * t))]
+    torques = [np.full(N_MOTORS, v) for v in 0.3 * scenario.plant.torque_limit * np.sign(np.sin(2 * np.pi * 2.0 * t))]
     best = np.inf
     for _ in range(REPEATS):
         plant.reset(np.random.default_rng(0))
@@ -67,6 +68,31 @@ def _closed_loop_period(scenario: Scenario):
         result = run_loop(plant, controller, signals, rng=seeds(scenario)[0])
         best = min(best, (time.perf_counter() - start) / max(result.ticks, 1))
     return best, result
+
+
+def _gym_step_period(scenario: Scenario) -> float | None:
+    """Best wall time per ``step`` of the Gymnasium env in residual mode with zero actions (the
+    same plant and ``proposed`` as the closed loop, plus the env's bookkeeping); None without
+    gymnasium."""
+    try:
+        from mms_twin.run.gym_env import MMSTwinEnv
+    except ImportError:
+        return None
+    env = MMSTwinEnv(scenario, residual=True, terminate_outside_envelope=False)
+    zero = np.zeros(N_MOTORS)
+    env.reset(seed=scenario.seed)
+    env.step(zero)  # compiled kernels load on first use
+    best = np.inf
+    for _ in range(REPEATS):
+        env.reset(seed=scenario.seed)
+        steps, done = 0, False
+        start = time.perf_counter()
+        while not done:
+            _, _, terminated, truncated, _ = env.step(zero)
+            done = terminated or truncated
+            steps += 1
+        best = min(best, (time.perf_counter() - start) / steps)
+    return best
 
 
 def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
@@ -97,6 +123,7 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         sink.close()
         record_tick = (time.perf_counter() - start) / max(len(trace), 1)
 
+    gym_step = _gym_step_period(_scenario(seconds, "proposed"))
     lumped = _scenario(seconds, controller, kind="lumped")
     lumped_open = _open_loop_period(lumped)
     lumped_closed, _ = _closed_loop_period(lumped)
@@ -110,6 +137,11 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         ("lumped plant, open loop", f"{lumped_open * 1e6:.1f} us/period", f"{period / lumped_open:.1f}x real time"),
         (f"closed loop lumped + {controller}", f"{lumped_closed * 1e6:.1f} us/tick", f"{period / lumped_closed:.1f}x real time"),
     ]
+    if gym_step is None:
+        rows.append(("gym env step, residual proposed", "(gymnasium not installed)", ""))
+    else:
+        rows.append(("gym env step, residual proposed", f"{gym_step * 1e6:.0f} us/step",
+                     f"{period / gym_step:.2f}x real time"))
     width = max(len(r[0]) for r in rows)
     lines = [
         f"mms-twin bench: {seconds:g} s simulated per figure, control period {period * 1e3:g} ms, "
@@ -123,4 +155,6 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         f"  closed loop / twin plant alone:                {closed_period / twin_period:.2f}",
         f"  {controller} tick / twin physics period:        {ctrl_tick / twin_period:.3f}",
     ]
+    if gym_step is not None and controller == "proposed":
+        lines.append(f"  gym env step / closed loop tick (proposed):    {gym_step / closed_period:.2f}")
     return "\n".join(lines)

@@ -17,7 +17,8 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-from mms_twin.control.base import Controller, Reference
+from mms_twin.control.base import Controller
+from mms_twin.interface import N_MOTORS, Reference
 from mms_twin.io.trace import TraceBuffer, standard_columns, trace_layout
 from mms_twin.plant.base import Plant, PlantDivergedError
 from mms_twin.run.faults import FaultSchedule
