@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from numba import njit
+from mms_twin._jit import njit
 from pydantic import ConfigDict
 
 from mms_twin.control.filter_bank import FilterBank

@@ -41,7 +41,7 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
+from mms_twin._jit import njit
 from pydantic import ConfigDict
 
 Activation = Literal["mexican_hat", "morlet"]

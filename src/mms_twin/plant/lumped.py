@@ -43,7 +43,7 @@ import time as _time
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
+from mms_twin._jit import njit
 
 from mms_twin.control.base import N_MOTORS, Measurement
 from mms_twin.plant.base import LumpedParams, PlantDivergedError, PlantState

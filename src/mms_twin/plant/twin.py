@@ -39,7 +39,7 @@ import math
 import mujoco
 import numpy as np
 import numpy.typing as npt
-from numba import njit
+from mms_twin._jit import njit
 
 from mms_twin import LOAD_NAME, MOTOR_NAMES
 from mms_twin.control.base import N_MOTORS, Measurement

@@ -1,0 +1,68 @@
+"""A deferred ``numba.njit``: numba is imported and the kernel compiled at its first call.
+
+Importing numba costs about a third of a second, which ``mms-twin validate`` (schema only, no
+simulation) must not pay. Modules that define kernels write ``from mms_twin._jit import njit``
+instead of ``from numba import njit``; the decorated function is a :class:`DeferredKernel` until
+first called. Then it
+
+1. replaces every deferred kernel it references by name (``co_names``) in its module's globals
+   with the compiled dispatcher, so numba types them as ordinary compiled functions (a kernel
+   called from another kernel, also across modules: ``from friction import friction_kernel``);
+2. compiles itself with exactly the options given (same ``cache=True`` entries as before), and
+3. rebinds its own name in its module's globals to the dispatcher.
+
+After that, calls from its own module go straight to numba's dispatcher; a name imported into
+another module (``from chd import chd_advance``) keeps the wrapper and pays one Python call
+more. The compiled code is the one ``numba.njit`` would have made at import, so results are
+bit-identical.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any
+
+__all__ = ["DeferredKernel", "njit"]
+
+
+class DeferredKernel:
+    """A Python function to be compiled by ``numba.njit(**options)`` on first use."""
+
+    def __init__(self, py_func: Callable[..., Any], options: dict[str, Any]) -> None:
+        self.py_func = py_func
+        self._options = options
+        self._dispatcher: Any = None
+        functools.update_wrapper(self, py_func)
+
+    def compiled(self) -> Any:
+        """The numba dispatcher (imports numba and compiles on the first call)."""
+        if self._dispatcher is None:
+            import numba
+
+            namespace = self.py_func.__globals__
+            for name in self.py_func.__code__.co_names:
+                value = namespace.get(name)
+                if isinstance(value, DeferredKernel):
+                    namespace[name] = value.compiled()
+            self._dispatcher = numba.njit(**self._options)(self.py_func)
+            if namespace.get(self.py_func.__name__) is self:
+                namespace[self.py_func.__name__] = self._dispatcher
+        return self._dispatcher
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        return self.compiled()(*args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:  # signatures, inspect_types, ... of the dispatcher
+        if name.startswith("__") or name in {"py_func", "_options", "_dispatcher"}:
+            raise AttributeError(name)
+        return getattr(self.compiled(), name)
+
+
+def njit(*args: Any, **options: Any) -> Any:
+    """``@njit`` or ``@njit(cache=True, ...)``, as ``numba.njit``, compiled at first call."""
+    if args and callable(args[0]) and len(args) == 1 and not options:
+        return DeferredKernel(args[0], {})
+    if args:
+        raise TypeError("mms_twin._jit.njit takes keyword options only (no signatures)")
+    return lambda func: DeferredKernel(func, options)
