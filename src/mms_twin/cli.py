@@ -38,16 +38,39 @@ def _command_line(argv: Sequence[str]) -> str:
     return "mms-twin " + " ".join(shlex.quote(a) for a in argv)
 
 
-def _load(path: str):
+def _load(path: str, overrides: dict | None = None):
     from mms_twin.run.scenario import load_scenario
 
-    return load_scenario(path)
+    return load_scenario(path, overrides=overrides)
+
+
+def _add_override_args(p: argparse.ArgumentParser) -> None:
+    """--set KEY=VALUE (repeatable), --duration, --seed: changes to the scenario's raw data,
+    validated like the file (docs/contracts.md)."""
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override one scenario key before validation, e.g. "
+                   "plant.geometry.circular_backlash=1e-3 or reference.kind=scurve (repeatable; "
+                   "VALUE is read as TOML, a bare word as a string)")
+    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (same as --set duration=S)")
+    p.add_argument("--seed", type=int, metavar="N", help="master seed (same as --set seed=N)")
+
+
+def _overrides(args: argparse.Namespace) -> dict:
+    """The dotted-key overrides of --set/--duration/--seed, in the order given (the last wins)."""
+    from mms_twin.run.overrides import parse_assignment
+
+    out = dict(parse_assignment(text) for text in args.overrides)
+    if args.duration is not None:
+        out["duration"] = args.duration
+    if args.seed is not None:
+        out["seed"] = args.seed
+    return out
 
 
 def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from mms_twin.run.runner import default_out_dir, run_scenario
 
-    scenario = _load(args.scenario)
+    scenario = _load(args.scenario, _overrides(args))
     if args.controller:
         error = _unknown_controllers([args.controller])
         if error:
@@ -67,19 +90,14 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
         quiet=args.quiet,
         command=_command_line(argv),
     )
-    s, m = outcome.summary, outcome.summary["metrics"]
+    s = outcome.summary
     print(
-        f"{scenario.name} [{scenario.controller}, {s['plant']}] {s['termination']}: "
+        f"{scenario.name} [{scenario.controller}, {s['plant']}, seed {scenario.seed}] {s['termination']}: "
         f"{s['sim_time_s']:.3f} of {scenario.duration:g} s simulated in {s['wall_time_s']:.2f} s"
     )
     if s["termination"] != "completed":
         print(f"  {s['message']}; the files hold what was recorded until then", file=sys.stderr)
-    print(
-        f"  rms error {m['rms_error']:.3e} rad, max |e| {m['max_abs_error']:.3e} rad, "
-        f"reversal peak {m['reversal_peak_error']:.3e} rad, "
-        f"envelope {'ok' if s['envelope_ok'] else 'VIOLATED'} "
-        f"({m['envelope_violation_fraction']:.2%} of samples outside)"
-    )
+    print(_run_summary_lines(s, steady_start=scenario.check.steady_start))
     for key, c in s["bound_checks"].items():
         print(f"  {key} {c['value']:.3e} <= {c['bound']:.3e}: {'ok' if c['ok'] else 'FAILED'}")
     files = [f for f in s["files"].values() if f]
@@ -87,6 +105,23 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if s["files"]["recording"]:
         print(f"  view: rerun {out_dir / 'recording.rrd'}")
     return outcome.exit_code
+
+
+def _run_summary_lines(summary: dict, *, steady_start: float) -> str:
+    """The console figures of a run: the headline (steady window, mrad) first, then the whole run."""
+    from mms_twin.io.report import format_value, headline_items
+
+    m = summary["metrics"]
+    head = ", ".join(f"{label} {value}{unit}" for label, value, unit in headline_items(m))
+    steady = (f"  steady (t >= {steady_start:g} s): {head}\n" if summary["sim_time_s"] > steady_start
+              else f"  no steady window: the run ends before t = {steady_start:g} s (check.steady_start)\n")
+    return (
+        steady +
+        f"  whole run: RMS e {format_value(m['rms_error'], 1e3)} mrad, "
+        f"max |e| {format_value(m['max_abs_error'], 1e3)} mrad (start-up included); "
+        f"envelope {'ok' if summary['envelope_ok'] else 'VIOLATED'} "
+        f"({m['envelope_violation_fraction']:.2%} of samples outside)"
+    )
 
 
 def _cmd_validate(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -116,7 +151,10 @@ def _cmd_compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from mms_twin.control.registry import CONTROLLER_NAMES
     from mms_twin.run.compare import compare
 
-    scenario = _load(args.scenario)
+    if args.seeds < 1:
+        return _fail(f"--seeds: must be >= 1, got {args.seeds}")
+    if args.jobs is not None and args.jobs < 1:
+        return _fail(f"--jobs: must be >= 1, got {args.jobs}")
     names = (
         [n.strip() for n in args.controllers.split(",") if n.strip()]
         if args.controllers is not None
@@ -125,13 +163,12 @@ def _cmd_compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
     error = _unknown_controllers(names)
     if error:
         return _fail(f"--controllers: {error}")
-    out_dir = Path(args.out) if args.out else Path(os.environ.get("MMS_TWIN_RUNS", "runs")) / f"{scenario.name}-compare"
-    print(f"comparing {', '.join(names)} on {scenario.name}"
-          f"{f' over {args.seeds} seeds' if args.seeds > 1 else ''} ...")
-    if args.seeds < 1:
-        return _fail(f"--seeds: must be >= 1, got {args.seeds}")
+    scenario = _load(args.scenario, _overrides(args))
+    out_dir = Path(args.out) if args.out else _default_compare_dir(scenario, args.seeds)
     if not scenario.outputs.trace:
         return _fail(f"{args.scenario}: outputs.trace: compare needs trace = true (its plots read the traces)")
+    print(f"comparing {', '.join(names)} on {scenario.name}"
+          f"{f' over {args.seeds} seeds' if args.seeds > 1 else ''} ...")
     summaries = compare(
         scenario, names, out_dir=out_dir, seeds=args.seeds, jobs=args.jobs,
         scheduler=args.scheduler, command=_command_line(argv),
@@ -140,6 +177,12 @@ def _cmd_compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
     print(f"results in {out_dir}/: comparison.json, comparison.md, *.png, one folder per controller")
     diverged = [n for n, s in summaries.items() if s["termination"] == "diverged"]
     return EXIT_DIVERGED if diverged else EXIT_OK
+
+
+def _default_compare_dir(scenario, seeds: int) -> Path:
+    """``runs/<scenario>-compare-seed<S>`` (or ``-seeds<S>-<S+N-1>``) under $MMS_TWIN_RUNS."""
+    tag = f"seed{scenario.seed}" if seeds == 1 else f"seeds{scenario.seed}-{scenario.seed + seeds - 1}"
+    return Path(os.environ.get("MMS_TWIN_RUNS", "runs")) / f"{scenario.name}-compare-{tag}"
 
 
 def _cmd_model(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -202,6 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     live.add_argument("--connect", metavar="URL", help="stream to a running Rerun viewer (rerun+http://host:9876/proxy)")
     p.add_argument("--check", action="store_true", help="exit 1 if the envelope or a [check] bound is violated")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_override_args(p)
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("validate", help="check scenario files against the schema")
@@ -218,9 +262,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="runs per controller, seeds SEED..SEED+N-1 from the scenario's seed; the table shows means")
     p.add_argument("--jobs", type=int, metavar="N", help="local worker processes (default: cores)")
     p.add_argument("--scheduler", metavar="ADDR", help="Dask scheduler address, to run on a cluster")
+    _add_override_args(p)
     p.set_defaults(func=_cmd_compare)
 
-    p = sub.add_parser("model", help="the gear-train model: check, export, identify")
+    p = sub.add_parser("model", help="the gear-train model: check, export, render, identify, frf")
     msub = p.add_subparsers(dest="model_command", required=True, metavar="ACTION")
     m = msub.add_parser("check", help="build the model, compare with models/mms4.xml, step it briefly")
     m.add_argument("--scenario", help="use this scenario's geometry instead of the default")
@@ -229,19 +274,239 @@ def build_parser() -> argparse.ArgumentParser:
     m = msub.add_parser("render", help="render the gear train at rest to a PNG (headless: EGL)")
     m.add_argument("--scenario", help="use this scenario's geometry instead of the default")
     m.add_argument("--out", metavar="PNG", default="gear_train.png", help="image path (default gear_train.png)")
-    m.add_argument("--width", type=int, default=640)
-    m.add_argument("--height", type=int, default=480)
+    m.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
+    m.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")
     m = msub.add_parser("identify", help="measure ratio, free play, mesh stiffness/damping, inertias on the twin")
     m.add_argument("--scenario", help="use this scenario's geometry instead of the default")
     m.add_argument("--write", action="store_true", help="write models/mms4.identified.json for scenarios to use")
     m.add_argument("--out", metavar="PATH", help="write the identification to PATH")
+    _add_frf_parser(msub)
     p.set_defaults(func=_cmd_model)
 
     p = sub.add_parser("bench", help="physics and closed-loop speed on this machine, as ratios")
     p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per measurement")
     p.add_argument("--controller", default="proposed", help="controller for the closed-loop figures")
     p.set_defaults(func=_cmd_bench)
+    _add_usability_parsers(parser, sub)
     return parser
+
+
+
+# --- report, list, frf, --version and the help texts (issue 14) ---------------------------------
+
+EXIT_CODES_HELP = """exit codes:
+  0    ok
+  1    a check violated under --check (the envelope or a [check] bound)
+  2    invalid input or environment (one line naming the file, the field and what was expected)
+  3    the simulation diverged (what was recorded is kept)
+  4    internal error
+  130  interrupted (Ctrl-C; partial results kept, marked interrupted)"""
+
+_EXAMPLES: dict[str, list[str]] = {
+    "": ["mms-twin run scenarios/paper_sine.toml",
+         "mms-twin compare scenarios/paper_sine.toml --seeds 3",
+         "mms-twin report runs/paper_sine-compare-seed1/pid runs/paper_sine-compare-seed1/proposed",
+         "mms-twin list controllers"],
+    "run": ["mms-twin run scenarios/paper_sine.toml",
+            "mms-twin run scenarios/paper_sine.toml --controller pid --seed 7 --duration 3",
+            "mms-twin run scenarios/paper_sine.toml --set plant.geometry.circular_backlash=1e-3 "
+            "--set reference.frequency=0.125",
+            "mms-twin run runs/paper_sine-proposed-seed1/summary.json   # re-run what a summary recorded"],
+    "validate": ["mms-twin validate scenarios/*.toml",
+                 "mms-twin validate scenarios/paper_sine.toml --resolved > mine.json   # a scenario too",
+                 "mms-twin validate --reference"],
+    "compare": ["mms-twin compare scenarios/paper_sine.toml",
+                "mms-twin compare scenarios/paper_sine.toml --controllers pid,proposed --seeds 5",
+                "mms-twin compare scenarios/paper_sine.toml --set plant.geometry.circular_backlash=1e-3"],
+    "report": ["mms-twin report runs/paper_sine-pid-seed1 runs/paper_sine-proposed-seed1 --out runs/mine",
+               "mms-twin report runs/paper_sine-compare-seeds1-3   # every run folder inside"],
+    "model": ["mms-twin model check", "mms-twin model render --out gear_train.png",
+              "mms-twin model identify --write", "mms-twin model frf --out frf.png"],
+    "bench": ["mms-twin bench", "mms-twin bench --seconds 1 --controller pid"],
+    "list": ["mms-twin list controllers", "mms-twin list scenarios", "mms-twin list references"],
+}
+
+
+def _allowed_values() -> str:
+    """The names a user may give: controllers and reference kinds (for the help texts)."""
+    from mms_twin.control.registry import CONTROLLER_NAMES
+
+    return (f"controllers: {', '.join(CONTROLLER_NAMES)}\n"
+            f"reference kinds ([reference] kind): {', '.join(_reference_kinds())}")
+
+
+def _reference_kinds() -> list[str]:
+    import typing
+
+    from mms_twin.run.reference import ReferenceSpec
+
+    return [cls.kind for cls in typing.get_args(ReferenceSpec)]
+
+
+def _epilog(command: str) -> str:
+    examples = "\n".join(f"  {line}" for line in _EXAMPLES.get(command, []))
+    parts = [f"examples:\n{examples}"] if examples else []
+    if command in {"", "run", "compare", "validate", "list", "bench"}:
+        parts.append(_allowed_values())
+    parts.append(EXIT_CODES_HELP)
+    return "\n\n".join(parts)
+
+
+def _add_frf_parser(msub) -> None:
+    m = msub.add_parser(
+        "frf", help="plant frequency response from a chirp on the twin, with the lumped model's (Bode PNG)",
+        description="Drive the twin's four motors with one chirp torque (motor side, open loop), "
+        "estimate the frequency response load angle / mean motor torque and motor angle / mean "
+        "motor torque, and draw it over the lumped model's response to the same chirp.",
+    )
+    m.add_argument("--scenario", help="use this scenario's geometry instead of the default")
+    m.add_argument("--out", metavar="PNG", default="frf.png", help="Bode plot path (default frf.png); a .json beside it holds the data")
+    m.add_argument("--seconds", type=float, default=4.0, help="simulated seconds of chirp (default 4)")
+    m.add_argument("--f-min", type=float, default=1.0, help="chirp start frequency, Hz (default 1)")
+    m.add_argument("--f-max", type=float, default=200.0, help="chirp end frequency, Hz (default 200)")
+    m.add_argument("--amplitude", type=float, default=0.5, help="chirp torque amplitude per motor, N·m motor side (default 0.5)")
+    m.add_argument("--offset", type=float, default=0.0,
+                   help="constant torque per motor, N·m motor side, added to the chirp (default 0: "
+                   "the train crosses the backlash at every half period)")
+    m.set_defaults(func=_cmd_frf)
+
+
+def _cmd_frf(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    for name in ("seconds", "f_min", "amplitude"):
+        if not getattr(args, name) > 0:
+            return _fail(f"--{name.replace('_', '-')}: must be > 0, got {getattr(args, name)}")
+    if not args.f_max > args.f_min:
+        return _fail(f"--f-max: must be > --f-min = {args.f_min}, got {args.f_max}")
+    from mms_twin.plant.geometry import GearTrainSpec
+    from mms_twin.run.frf import frf_plot, measure_frf
+
+    geometry = _load(args.scenario).plant.geometry if args.scenario else GearTrainSpec()
+    result = measure_frf(geometry, seconds=args.seconds, f_min=args.f_min, f_max=args.f_max,
+                         amplitude=args.amplitude, offset=args.offset)
+    path = frf_plot(result, args.out)
+    print(result.summary())
+    print(f"wrote {path} and {path.with_suffix('.json')}")
+    return EXIT_OK
+
+
+def _run_dirs(paths: Sequence[str]) -> list[Path]:
+    """Each PATH that holds a summary.json, or the run folders inside it (two levels down)."""
+    found: list[Path] = []
+    for text in paths:
+        p = Path(text)
+        if p.is_file() and p.name == "summary.json":
+            p = p.parent
+        if (p / "summary.json").is_file():
+            found.append(p)
+            continue
+        inner = sorted(d.parent for d in [*p.glob("*/summary.json"), *p.glob("*/*/summary.json")])
+        if not inner:
+            raise FileNotFoundError(2, "no such run folder", f"{text}: summary.json")
+        found.extend(inner)
+    return found
+
+
+def _cmd_report(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    import json
+
+    from mms_twin.run.compare import write_report
+
+    try:
+        dirs = _run_dirs(args.runs)
+    except FileNotFoundError as err:
+        return _fail(f"{err.filename}: not found (expected a run folder holding summary.json and trace.parquet)")
+    groups: dict[str, list[tuple[dict, Path]]] = {}
+    keys: dict[str, str] = {}
+    scenario_names = set()
+    for d in dirs:
+        try:
+            summary = json.loads((d / "summary.json").read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as err:
+            return _fail(f"{d / 'summary.json'}: not a readable summary ({err})")
+        if not (d / "trace.parquet").is_file():
+            return _fail(f"{d}: trace.parquet: missing (the run had outputs.trace = false); report needs the trace")
+        scenario = dict(summary.get("scenario") or {})
+        scenario.pop("seed", None)
+        key = json.dumps(scenario, sort_keys=True)
+        label = summary["controller"]
+        if label in keys and keys[label] != key:  # same controller, another scenario: name by folder
+            label = f"{summary['controller']} ({d.name})"
+        keys.setdefault(label, key)
+        scenario_names.add(summary.get("scenario_name", "?"))
+        groups.setdefault(label, []).append((summary, d))
+    name = " + ".join(sorted(scenario_names))
+    out_dir = Path(args.out) if args.out else Path(os.environ.get("MMS_TWIN_RUNS", "runs")) / "report"
+    write_report(groups, out_dir=out_dir, scenario_name=name, command=_command_line(argv))
+    print((out_dir / "comparison.md").read_text())
+    print(f"results in {out_dir}/: comparison.json, comparison.md, *.png (from {len(dirs)} run folders, nothing re-simulated)")
+    return EXIT_OK
+
+
+def _scenario_dir() -> Path:
+    """The shipped ``scenarios/`` folder (source tree), else ./scenarios."""
+    shipped = Path(__file__).resolve().parents[2] / "scenarios"
+    return shipped if shipped.is_dir() else Path("scenarios")
+
+
+def _cmd_list(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    if args.what == "controllers":
+        from mms_twin.control.registry import CONTROLLER_NAMES
+
+        for name in CONTROLLER_NAMES:
+            print(name)
+    elif args.what == "references":
+        for kind in _reference_kinds():
+            print(kind)
+    else:
+        from mms_twin.run.scenario import ScenarioError, scenario_data
+
+        folder = _scenario_dir()
+        for path in sorted(folder.glob("*.toml")):
+            try:
+                data = scenario_data(path)
+            except ScenarioError as err:
+                print(f"{path}  (invalid: {err.expected})")
+                continue
+            ci = " [CI]" if data.get("check", {}).get("ci") else ""
+            print(f"{os.path.relpath(path)}{ci}  {data.get('description', '')}")
+    return EXIT_OK
+
+
+def _version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("mms-twin")
+    except metadata.PackageNotFoundError:
+        from mms_twin import __version__
+
+        return __version__
+
+
+def _add_usability_parsers(parser: argparse.ArgumentParser, sub) -> None:
+    """--version, ``report``, ``list``, and examples/allowed values/exit codes on every --help."""
+    parser.add_argument("--version", action="version", version=f"mms-twin {_version()}")
+    p = sub.add_parser("report", help="comparison table and plots from existing run folders (no re-simulation)")
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR",
+                   help="run folders (holding summary.json and trace.parquet), or a folder of them "
+                   "(a compare output); runs of one controller on one scenario are averaged over seeds")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/report)")
+    p.set_defaults(func=_cmd_report)
+    p = sub.add_parser("list", help="what there is: controllers, shipped scenarios, reference kinds")
+    p.add_argument("what", choices=("controllers", "scenarios", "references"))
+    p.set_defaults(func=_cmd_list)
+
+    def decorate(p: argparse.ArgumentParser, command: str) -> None:
+        p.formatter_class = argparse.RawDescriptionHelpFormatter
+        p.epilog = _epilog(command)
+
+    decorate(parser, "")
+    for name, p in sub.choices.items():
+        decorate(p, name)
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for child in action.choices.values():
+                    decorate(child, name)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

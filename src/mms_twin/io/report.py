@@ -27,46 +27,115 @@ from mms_twin.io.metrics import reversal_indices
 from mms_twin.io.results import atomic_path, write_json
 from mms_twin.io.trace import motor_columns
 
-__all__ = ["TABLE_COLUMNS", "markdown_table", "write_comparison"]
+__all__ = ["HEADLINE_COLUMNS", "TABLE_COLUMNS", "format_value", "headline_items", "markdown_table", "write_comparison"]
 
 _Trace = Mapping[str, npt.NDArray[np.float64]]
 
 # (metric key, header with units, scale from SI to the shown unit, format)
-TABLE_COLUMNS: tuple[tuple[str, str, float, str], ...] = (
-    ("rms_error", "RMS e (mrad)", 1e3, "{:.4g}"),
-    ("max_abs_error", "max abs e (mrad)", 1e3, "{:.4g}"),
-    ("iae", "IAE (mrad·s)", 1e3, "{:.4g}"),
+HEADLINE_COLUMNS: tuple[tuple[str, str, float, str], ...] = (
     ("steady_rms_error", "steady RMS e (mrad)", 1e3, "{:.4g}"),
     ("steady_max_abs_error", "steady max abs e (mrad)", 1e3, "{:.4g}"),
-    ("envelope_violation_fraction", "envelope violated (% of ticks)", 100.0, "{:.2f}"),
     ("reversal_peak_error", "reversal peak abs e (mrad)", 1e3, "{:.4g}"),
+    ("flank_changes", "flank changes per motor", 1.0, "{:.4g}"),
     ("bias_impulse", "bias impulse ∫Σ|ω|dt (N·m·s)", 1.0, "{:.4g}"),
-    ("control_energy", "control energy ∫Σu²dt (N²·m²·s)", 1.0, "{:.4g}"),
-    ("mesh_open_fraction", "a mesh open (% of time)", 100.0, "{:.1f}"),
-    ("flank_changes", "flank changes per motor", 1.0, "{:.0f}"),
 )
-"""Columns of ``comparison.md``; torques and energies are motor side."""
+"""The figures that matter first (console, ``comparison.md``, ``metrics.png``): the steady-window
+error in mrad, the peak error after reversals, how often the pinions cross the gap, the bias cost."""
 
-_BAR_METRICS = ("rms_error", "max_abs_error", "reversal_peak_error",
-                "envelope_violation_fraction", "bias_impulse", "control_energy")  # fmt: skip
+TABLE_COLUMNS: tuple[tuple[str, str, float, str], ...] = HEADLINE_COLUMNS + (
+    ("control_energy", "control energy ∫Σu²dt (N²·m²·s)", 1.0, "{:.4g}"),
+    ("rms_error", "RMS e, whole run (mrad)", 1e3, "{:.4g}"),
+    ("max_abs_error", "max abs e, whole run (mrad)", 1e3, "{:.4g}"),
+    ("iae", "IAE (mrad·s)", 1e3, "{:.4g}"),
+    ("envelope_violation_fraction", "envelope violated (% of ticks)", 100.0, "{:.2f}"),
+    ("mesh_open_fraction", "a mesh open (% of time)", 100.0, "{:.1f}"),
+    ("step_overshoot", "step overshoot (%)", 100.0, "{:.3g}"),
+    ("step_settling_time", "step settling time (s)", 1.0, "{:.3g}"),
+    ("step_steady_error", "step steady abs e (mrad)", 1e3, "{:.3g}"),
+)
+"""Columns of ``comparison.md``, headline first; torques and energies are motor side. A column no
+controller has a value for (the step metrics of a sine) is left out."""
+
+_HEADLINE_UNITS = {"steady_rms_error": " mrad", "steady_max_abs_error": " mrad",
+                   "reversal_peak_error": " mrad", "flank_changes": " per motor",
+                   "bias_impulse": " N·m·s"}  # fmt: skip
+_HEADLINE_LABELS = {"steady_rms_error": "RMS e", "steady_max_abs_error": "max |e|",
+                    "reversal_peak_error": "reversal peak |e|", "flank_changes": "flank changes",
+                    "bias_impulse": "bias impulse ∫Σ|ω|dt"}  # fmt: skip
+
+
+def format_value(value: float | None, scale: float = 1.0, digits: int = 3) -> str:
+    """``value·scale`` in ``digits`` significant digits, without hiding what counts carry.
+
+    ``None`` and non-finite values are ``–``. A value that is exact in two decimals (flank
+    changes averaged over four motors: 8.5, 24.25) is printed exactly rather than rounded to
+    ``digits``; large numbers are never put in exponent form.
+
+    >>> format_value(8.5), format_value(24.25), format_value(8.5e-5, 1e3), format_value(None)
+    ('8.5', '24.25', '0.085', '–')
+    """
+    if value is None or not np.isfinite(value):
+        return "–"
+    v = float(value) * scale
+    if v == 0:
+        return "0"
+    exact = f"{v:.2f}".rstrip("0").rstrip(".")
+    if abs(v) >= 1 and float(exact) == v:
+        return exact
+    if abs(v) >= 10**digits:
+        return f"{v:.0f}"
+    return f"{v:.{digits}g}"
+
+
+def headline_items(metrics: Mapping[str, float | None]) -> list[tuple[str, str, str]]:
+    """(label, value, unit) of each :data:`HEADLINE_COLUMNS` metric, for the console."""
+    return [
+        (_HEADLINE_LABELS[key], format_value(metrics.get(key), scale), _HEADLINE_UNITS[key])
+        for key, _, scale, _ in HEADLINE_COLUMNS
+    ]
+
+
+_BAR_METRICS = tuple(key for key, *_ in HEADLINE_COLUMNS) + ("control_energy", "envelope_violation_fraction")
 _MOTOR_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728")
 _CONTROLLER_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f")
 
 
-def markdown_table(metrics_by_controller: Mapping[str, Mapping[str, float]]) -> str:
-    """A Markdown table, one row per controller, columns :data:`TABLE_COLUMNS`.
+def _present(metrics_by_controller: Mapping[str, Mapping[str, float | None]], key: str) -> bool:
+    return any(m.get(key) is not None and np.isfinite(m[key]) for m in metrics_by_controller.values())
 
-    A metric a controller did not report shows as ``–``.
+
+def markdown_table(metrics_by_controller: Mapping[str, Mapping[str, float | None]]) -> str:
+    """A Markdown table, one row per controller, columns :data:`TABLE_COLUMNS` (headline first).
+
+    A metric a controller did not report shows as ``–``; a column no controller reports is left
+    out. Values go through :func:`format_value` (no count is rounded away).
     """
+    columns = [c for c in TABLE_COLUMNS if _present(metrics_by_controller, c[0])]
     # A literal '|' would end a cell: escape it (GitHub-flavoured Markdown).
-    header = "| controller | " + " | ".join(h.replace("|", r"\|") for _, h, _, _ in TABLE_COLUMNS) + " |"
-    rule = "|---|" + "---:|" * len(TABLE_COLUMNS)
+    header = "| controller | " + " | ".join(h.replace("|", r"\|") for _, h, _, _ in columns) + " |"
+    rule = "|---|" + "---:|" * len(columns)
     lines = [header, rule]
     for name, metrics in metrics_by_controller.items():
+        cells = [format_value(metrics.get(key), scale, 4) for key, _, scale, _ in columns]
+        lines.append(f"| `{name}` | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def spread_table(spread_by_controller: Mapping[str, Mapping[str, Mapping[str, float]]]) -> str:
+    """Markdown: the :data:`HEADLINE_COLUMNS` over seeds as ``mean ± std (min–max)``.
+
+    ``spread_by_controller[name][metric]`` holds ``mean``, ``std`` (population), ``min``, ``max``.
+    """
+    columns = [c for c in HEADLINE_COLUMNS if any(key_spread.get(c[0]) for key_spread in spread_by_controller.values())]
+    header = "| controller | " + " | ".join(h.replace("|", r"\|") for _, h, _, _ in columns) + " |"
+    lines = [header, "|---|" + "---:|" * len(columns)]
+    for name, spread in spread_by_controller.items():
         cells = []
-        for key, _, scale, fmt in TABLE_COLUMNS:
-            value = metrics.get(key)
-            cells.append("–" if value is None or not np.isfinite(value) else fmt.format(value * scale))
+        for key, _, scale, _ in columns:
+            s = spread.get(key)
+            cells.append("–" if not s else
+                         f"{format_value(s['mean'], scale)} ± {format_value(s['std'], scale)} "
+                         f"({format_value(s['min'], scale)}–{format_value(s['max'], scale)})")
         lines.append(f"| `{name}` | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -79,6 +148,7 @@ def write_comparison(
     backlash_half_width: float,
     command: str,
     note: str = "",
+    spread: Mapping[str, Mapping[str, Mapping[str, float]]] | None = None,
 ) -> dict[str, Path]:
     """Write the comparison files for one scenario run with several controllers.
 
@@ -97,6 +167,9 @@ def write_comparison(
         The shell command that regenerates this report (quoted in ``comparison.md``).
     note : str, optional
         A sentence placed under the table (e.g. how many seeds the metrics average).
+    spread : mapping controller -> metric -> {mean, std, min, max}, optional
+        With several seeds: a second table of the headline metrics' spread (:func:`spread_table`),
+        and error bars (min–max) on ``metrics.png``.
 
     Returns
     -------
@@ -117,6 +190,7 @@ def write_comparison(
         + "\nErrors are load side (e = θ_m − y_d); torques and energies are motor side. "
         "Plots: `error.png`, `reversal.png`, `metrics.png`.\n\n"
         + (f"{note}\n\n" if note else "")
+        + (f"Spread over seeds, mean ± std (min–max):\n\n{spread_table(spread)}\n" if spread else "")
         + f"Regenerate with:\n\n```sh\n{command}\n```\n"
     )
     with atomic_path(out / "comparison.md") as tmp:
@@ -124,7 +198,7 @@ def write_comparison(
     paths["markdown"] = out / "comparison.md"
     paths["error_plot"] = _save(_error_figure(traces, scenario_name), out / "error.png")
     paths["reversal_plot"] = _save(_reversal_figure(traces, scenario_name, backlash_half_width), out / "reversal.png")
-    paths["metrics_plot"] = _save(_metrics_figure(metrics, scenario_name), out / "metrics.png")
+    paths["metrics_plot"] = _save(_metrics_figure(metrics, scenario_name, spread), out / "metrics.png")
     return paths
 
 
@@ -241,21 +315,42 @@ def _reversal_figure(traces: Mapping[str, _Trace], scenario_name: str, alpha: fl
     return fig
 
 
-def _metrics_figure(metrics: Mapping[str, Mapping[str, float]], scenario_name: str) -> Any:
+def _metrics_figure(
+    metrics: Mapping[str, Mapping[str, float]],
+    scenario_name: str,
+    spread: Mapping[str, Mapping[str, Mapping[str, float]]] | None = None,
+) -> Any:
+    """Bars of :data:`_BAR_METRICS` (headline first); a panel whose values are all zero or
+    missing (no envelope violation, no bias) is left out. With ``spread``: min–max error bars."""
     info = {key: (header, scale) for key, header, scale, _ in TABLE_COLUMNS}
     names = list(metrics)
-    fig = _figure(11.0, 6.2)
-    axes = fig.subplots(2, 3).ravel()
-    fig.suptitle(f"{scenario_name}: metrics per controller")
+
+    def values_of(key: str) -> npt.NDArray[np.float64]:
+        raw = [metrics[c].get(key) for c in names]
+        return np.array([np.nan if v is None else v * info[key][1] for v in raw], dtype=float)
+
+    keys = [k for k in _BAR_METRICS if np.any(np.nan_to_num(values_of(k)) != 0)]
+    cols = 3 if len(keys) > 4 else max(1, min(len(keys), 2))
+    rows = max(1, -(-len(keys) // cols))
+    fig = _figure(11.0, 0.4 + 2.9 * rows)
+    axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
+    fig.suptitle(f"{scenario_name}: metrics per controller"
+                 + (" (bars: mean over seeds, whiskers: min–max)" if spread else ""))
     x = np.arange(len(names))
-    for ax, key in zip(axes, _BAR_METRICS):
+    for ax, key in zip(axes, keys):
         header, scale = info[key]
-        values = np.array([metrics[c].get(key, np.nan) * scale for c in names], dtype=float)
+        values = values_of(key)
         bars = ax.bar(x, np.nan_to_num(values), color=[_color(k) for k in range(len(names))])
-        ax.bar_label(bars, labels=[f"{v:.3g}" if np.isfinite(v) else "–" for v in values], fontsize=7)
+        if spread:
+            lo = [spread.get(c, {}).get(key, {}).get("min", np.nan) * scale for c in names]
+            hi = [spread.get(c, {}).get(key, {}).get("max", np.nan) * scale for c in names]
+            err = np.array([np.nan_to_num(values - lo), np.nan_to_num(np.array(hi) - values)])
+            ax.errorbar(x, np.nan_to_num(values), yerr=np.clip(err, 0, None), fmt="none", ecolor="k", capsize=3, lw=0.9)
+        ax.bar_label(bars, labels=[format_value(v) for v in values], fontsize=7)
         ax.set_title(header, fontsize=9)
         ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
         ax.margins(y=0.15)
         ax.grid(True, axis="y", alpha=0.3)
+    for ax in axes[len(keys):]:
+        ax.set_visible(False)
     return fig
-

@@ -4,20 +4,22 @@ Runs are independent processes (MuJoCo objects do not pickle, so each worker bui
 from the resolved scenario), or tasks on a Dask cluster when a scheduler address is given. Every
 controller sees the same seeds, hence the same noise and disturbance realisations. With several
 seeds (``seed, seed + 1, ...`` from the scenario's master seed) the table shows the mean of each
-metric and ``comparison_seeds.json`` keeps every run's metrics.
+metric, a second table their spread (std, min, max; ``comparison_spread.json``), and
+``comparison_seeds.json`` keeps every run's metrics. :func:`write_report` makes the same files from
+existing run folders (``mms-twin report``).
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mms_twin.io.report import write_comparison
+from mms_twin.io.report import format_value, write_comparison
 from mms_twin.io.results import read_trace, write_json
 from mms_twin.run.runner import run_scenario
 from mms_twin.run.scenario import Scenario, parse_scenario
@@ -30,9 +32,77 @@ def _run_one(scenario_data: dict[str, Any], controller: str, seed: int, out_dir:
     return outcome.summary
 
 
-def _mean_metrics(runs: Sequence[dict[str, Any]]) -> dict[str, float]:
+def _mean_metrics(runs: Sequence[dict[str, Any]]) -> dict[str, float | None]:
+    """Mean of each metric over runs; ``None`` where any run has none (docs/contracts.md)."""
     keys = runs[0]["metrics"].keys()
-    return {k: float(np.mean([r["metrics"][k] for r in runs])) for k in keys}
+    out: dict[str, float | None] = {}
+    for k in keys:
+        values = [r["metrics"].get(k) for r in runs]
+        out[k] = None if any(v is None for v in values) else float(np.mean(values))
+    return out
+
+
+def spread_metrics(runs: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Per metric over runs: ``mean``, ``std`` (population, ddof = 0), ``min``, ``max``; metrics
+    missing (``None``) in any run are left out."""
+    out: dict[str, dict[str, float]] = {}
+    for k in runs[0]["metrics"]:
+        values = [r["metrics"].get(k) for r in runs]
+        if any(v is None for v in values):
+            continue
+        a = np.asarray(values, dtype=float)
+        out[k] = {"mean": float(a.mean()), "std": float(a.std()), "min": float(a.min()), "max": float(a.max())}
+    return out
+
+
+def write_report(
+    groups: Mapping[str, Sequence[tuple[dict[str, Any], Path]]],
+    *,
+    out_dir: str | Path,
+    scenario_name: str,
+    command: str,
+) -> dict[str, Path]:
+    """The comparison files from finished runs, without simulating (``compare`` and ``report``).
+
+    Parameters
+    ----------
+    groups : mapping label -> [(summary, run directory), ...]
+        One row per label (a controller); several runs under one label (seeds) give the mean in
+        ``comparison.json`` and the table, their spread (``comparison_spread.json``, a second
+        table, whiskers on ``metrics.png``) and every run's metrics in ``comparison_seeds.json``.
+        The plots show each label's first run.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results = {
+        label: (_mean_metrics([s for s, _ in runs]), read_trace(runs[0][1] / "trace.parquet"))
+        for label, runs in groups.items()
+    }
+    several = any(len(runs) > 1 for runs in groups.values())
+    note, spread = "", None
+    if several:
+        write_json(
+            out_dir / "comparison_seeds.json",
+            {label: {str(s["seed"]): s["metrics"] for s, _ in runs} for label, runs in groups.items()},
+        )
+        spread = {label: spread_metrics([s for s, _ in runs]) for label, runs in groups.items()}
+        write_json(out_dir / "comparison_spread.json", spread)
+        seeds = sorted({s["seed"] for runs in groups.values() for s, _ in runs})
+        counts = sorted({len(runs) for runs in groups.values()})
+        first = sorted({runs[0][0]["seed"] for runs in groups.values()})
+        note = (f"Metrics are means over seeds {seeds[0]}–{seeds[-1]} "
+                f"({'/'.join(map(str, counts))} runs per controller; each run in `comparison_seeds.json`, "
+                f"the spread in `comparison_spread.json`); plots show seed {', '.join(map(str, first))}.")
+    first_summary = next(iter(groups.values()))[0][0]
+    return write_comparison(
+        out_dir,
+        results,
+        scenario_name=scenario_name,
+        backlash_half_width=first_summary["design"]["backlash_half_width"],
+        command=command,
+        note=note,
+        spread=spread,
+    )
 
 
 def compare(
@@ -77,8 +147,9 @@ def compare(
         summaries[key] = summary
         name, seed = key
         label = name if seeds == 1 else f"{name} seed {seed}"
-        log(f"  {label}: {summary['termination']}, rms {summary['metrics']['rms_error']:.3g} rad "
-            f"({len(summaries)}/{len(runs)})")
+        m = summary["metrics"]
+        log(f"  {label}: {summary['termination']}, steady RMS e {format_value(m['steady_rms_error'], 1e3)} mrad, "
+            f"max |e| {format_value(m['steady_max_abs_error'], 1e3)} mrad ({len(summaries)}/{len(runs)})")
 
     if scheduler:
         try:
@@ -101,27 +172,10 @@ def compare(
                     done(futures[fut], fut.result())
 
     first = seed_list[0]
-    results = {
-        name: (
-            _mean_metrics([summaries[(name, s)] for s in seed_list]),
-            read_trace(Path(runs[(name, first)]) / "trace.parquet"),
-        )
-        for name in controllers
-    }
-    note = ""
-    if seeds > 1:
-        write_json(
-            out_dir / "comparison_seeds.json",
-            {name: {str(s): summaries[(name, s)]["metrics"] for s in seed_list} for name in controllers},
-        )
-        note = (f"Metrics are means over seeds {seed_list[0]}–{seed_list[-1]} ({seeds} runs per "
-                f"controller; each run in `comparison_seeds.json`); plots show seed {first}.")
-    write_comparison(
-        out_dir,
-        results,
+    write_report(
+        {name: [(summaries[(name, s)], Path(runs[(name, s)])) for s in seed_list] for name in controllers},
+        out_dir=out_dir,
         scenario_name=scenario.name,
-        backlash_half_width=summaries[(controllers[0], first)]["design"]["backlash_half_width"],
         command=command,
-        note=note,
     )
     return {name: summaries[(name, first)] for name in controllers}

@@ -186,6 +186,7 @@ def run_scenario(
 
 
 def default_out_dir(scenario: Scenario) -> Path:
-    """``runs/<scenario>-<controller>`` under the current directory (or $MMS_TWIN_RUNS)."""
+    """``runs/<scenario>-<controller>-seed<seed>`` under the current directory (or $MMS_TWIN_RUNS),
+    so runs of different seeds do not overwrite each other."""
     root = Path(os.environ.get("MMS_TWIN_RUNS", "runs"))
-    return root / f"{scenario.name}-{scenario.controller}"
+    return root / f"{scenario.name}-{scenario.controller}-seed{scenario.seed}"

@@ -262,8 +262,15 @@ def parse_scenario(data: Mapping[str, Any], *, source: str = "<scenario>") -> Sc
         raise ScenarioError(source, field, msg) from None
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read a scenario TOML file (or a ``summary.json`` holding a resolved scenario)."""
+def scenario_data(path: str | Path) -> dict[str, Any]:
+    """The raw (unvalidated) scenario mapping in ``path``: a scenario TOML, a ``summary.json``
+    (its ``"scenario"``) or the JSON ``mms-twin validate --resolved`` prints.
+
+    Raises
+    ------
+    ScenarioError
+        Missing file, invalid TOML/JSON, or a JSON file that is neither form.
+    """
     path = Path(path)
     source = str(path)
     if not path.is_file():
@@ -274,13 +281,47 @@ def load_scenario(path: str | Path) -> Scenario:
             data = json.loads(text)
         except json.JSONDecodeError as err:
             raise ScenarioError(source, "", f"not valid JSON ({err})") from None
-        if "scenario" not in data:
+        if not isinstance(data, dict):
+            raise ScenarioError(source, "", "expected a JSON object (a summary.json or a resolved scenario)")
+        if "scenario" in data:  # a summary.json
+            return dict(data["scenario"])
+        if "metrics" in data:
             raise ScenarioError(source, "scenario", "a summary.json must hold the resolved scenario")
-        data = data["scenario"]
-    else:
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as err:
-            raise ScenarioError(source, "", f"not valid TOML ({err})") from None
-        data.setdefault("name", path.stem)
-    return parse_scenario(data, source=source)
+        return data  # `mms-twin validate --resolved` output: the scenario itself
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(source, "", f"not valid TOML ({err})") from None
+    data.setdefault("name", path.stem)
+    return data
+
+
+def load_scenario(path: str | Path, *, overrides: Mapping[str, Any] | None = None) -> Scenario:
+    """Read a scenario TOML file (or a ``summary.json`` holding a resolved scenario, or the
+    output of ``mms-twin validate --resolved``).
+
+    Parameters
+    ----------
+    overrides : mapping of dotted key -> value, optional
+        Applied to the raw data before validation (:func:`mms_twin.run.overrides.apply_overrides`),
+        so an overridden value is checked like the same value in the file. An error in an
+        overridden key names ``--set`` as its source.
+    """
+    from mms_twin.run.overrides import OverrideError, apply_overrides
+
+    source = str(path)
+    data = scenario_data(path)
+    if not overrides:
+        return parse_scenario(data, source=source)
+    try:
+        data = apply_overrides(data, overrides)
+    except OverrideError as err:
+        raise ScenarioError("--set", err.key, err.expected) from None
+    try:
+        return parse_scenario(data, source=source)
+    except ScenarioError as err:
+        touched = [k for k in overrides if err.field == k or err.field.startswith(f"{k}.")
+                   or k.startswith(f"{err.field}.")]
+        if touched:
+            raise ScenarioError(f"{source} with --set {touched[0]}", err.field, err.expected) from None
+        raise
