@@ -133,7 +133,7 @@ def test_run_writes_the_three_contract_files_and_says_where(twin_run):
         assert name in stdout
     assert f"results in {out}" in stdout
     # nothing half-written is left behind by the atomic writers
-    assert sorted(p.name for p in out.iterdir()) == ["recording.rrd", "summary.json", "trace.parquet"]
+    assert sorted(p.name for p in out.iterdir()) == ["quicklook.png", "recording.rrd", "summary.json", "trace.parquet"]
 
 
 def test_summary_holds_every_contract_key(twin_run):
@@ -526,9 +526,9 @@ def test_console_script_runs_with_default_out_dir(tmp_path):
         env={k: v for k, v in ENV.items() if k != "MMS_TWIN_RUNS"}, cwd=tmp_path, timeout=300,
     )
     assert proc.returncode == 0, proc.stderr
-    out = tmp_path / "runs" / "tiny-proposed"
+    out = tmp_path / "runs" / "tiny-proposed-seed3"  # the seed is in the name: seeds do not overwrite
     assert (out / "summary.json").is_file() and (out / "trace.parquet").is_file()
-    assert "results in runs/tiny-proposed" in proc.stdout
+    assert "results in runs/tiny-proposed-seed3" in proc.stdout
     assert "Traceback" not in proc.stderr
 
 

@@ -18,7 +18,7 @@ def test_check_reports_ratio_and_committed_file() -> None:
 
 def test_check_other_geometry_skips_the_committed_file() -> None:
     text = check(GearTrainSpec(circular_backlash=1e-3), seconds=0.1)
-    assert "committed" not in text and "backlash 4 mrad" in text
+    assert "committed" not in text and "free play 2α = 4 mrad" in text
 
 
 def test_export_writes_the_generator_output(tmp_path) -> None:

@@ -68,12 +68,15 @@ def test_table_lists_every_controller_in_order_with_units(tmp_path):
     for unit in ("(mrad)", "(N·m·s)", "(% of ticks)"):
         assert unit in header
     # every row has as many cells as the header (no stray '|' from a header text)
-    n_cells = len(TABLE_COLUMNS) + 1
+    n_cells = header.count(" | ") + 1
+    shown = [c for c in TABLE_COLUMNS if results["dsc-chd"][0].get(c[0]) is not None]
+    assert n_cells == len(shown) + 1, "a column for every metric reported, none for one not reported"
     assert all(r.count(" | ") == n_cells - 1 for r in rows)
     assert COMMAND in md
-    # the shown RMS is the metric in mrad
+    # the table leads with the steady RMS, in mrad
+    assert header.startswith("| controller | steady RMS e (mrad) |")
     rms_shown = float(rows[1].split(" | ")[1])
-    assert rms_shown == pytest.approx(results["dsc-chd"][0]["rms_error"] * 1e3, rel=1e-3)
+    assert rms_shown == pytest.approx(results["dsc-chd"][0]["steady_rms_error"] * 1e3, rel=1e-3)
 
 
 def test_missing_or_nan_metric_shows_a_dash_and_json_null(tmp_path):

@@ -16,8 +16,9 @@ Anti-windup by back-calculation (Åström & Hägglund 2006, §3.5): the integrat
 saturate. f_ff ∈ [0, 1] (``acceleration_feedforward``, default 0: a plain PID) adds the rigid
 train's inertia times the reference acceleration, J_tot = J_m + 4·J.
 
-The sign convention differs from the DSC's e1 = θ_m − y_d only inside this module; the logged
-signal ``error`` is y_d − θ_m.
+Inside this module e = y_d − θ_m (positive gains act on a lagging load); the logged signals
+follow the package's one convention e = θ_m − y_d (the trace's ``error`` column, the DSC's e1):
+``ctrl.error`` = θ_m − y_d, ``ctrl.error_rate`` = low-pass(θ̇_m) − ẏ_d, ``ctrl.integral`` = ∫(θ_m − y_d)dt.
 """
 
 from __future__ import annotations
@@ -80,7 +81,9 @@ SIGNAL_NAMES: tuple[str, ...] = (
     "command",
     "saturated",
 )
-"""Signals of ``pid``: e (rad), ė_f (rad/s), ∫e (rad·s), U (N·m load side), saturation flag."""
+"""Signals of ``pid``: θ_m − y_d (rad), its filtered rate (rad/s) and integral (rad·s), U (N·m
+load side), saturation flag. The error signs are the trace's (e = θ_m − y_d), the opposite of
+the law's internal e."""
 
 
 class PIDController:
@@ -152,9 +155,9 @@ class PIDController:
             motor_torque=tau,
             bias_torque=self._bias.copy(),
             signals={
-                "error": e,
-                "error_rate": de,
-                "integral": self._integral,
+                "error": -e,
+                "error_rate": -de,
+                "integral": -self._integral,
                 "command": clipped,
                 "saturated": saturated,
             },

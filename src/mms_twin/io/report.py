@@ -101,14 +101,15 @@ _CONTROLLER_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8
 
 
 def _present(metrics_by_controller: Mapping[str, Mapping[str, float | None]], key: str) -> bool:
-    return any(m.get(key) is not None and np.isfinite(m[key]) for m in metrics_by_controller.values())
+    """Some controller reports ``key`` (a NaN counts: it shows as ``–``; ``None`` = not applicable)."""
+    return any(m.get(key) is not None for m in metrics_by_controller.values())
 
 
 def markdown_table(metrics_by_controller: Mapping[str, Mapping[str, float | None]]) -> str:
     """A Markdown table, one row per controller, columns :data:`TABLE_COLUMNS` (headline first).
 
-    A metric a controller did not report shows as ``–``; a column no controller reports is left
-    out. Values go through :func:`format_value` (no count is rounded away).
+    A metric a controller did not report (or NaN) shows as ``–``; a column no controller reports
+    (``None`` everywhere, e.g. step metrics of a sine) is left out. Values go through :func:`format_value` (no count is rounded away).
     """
     columns = [c for c in TABLE_COLUMNS if _present(metrics_by_controller, c[0])]
     # A literal '|' would end a cell: escape it (GitHub-flavoured Markdown).

@@ -551,6 +551,32 @@ class RerunSink:
             ]
             self._rec.send_columns(f"world/{joint}", indexes=index, columns=columns)
 
+    # -- recording properties ---------------------------------------------------------------
+
+    def set_properties(self, properties: Mapping[str, Mapping[str, Any]], *, name: str | None = None) -> None:
+        """Attach the run's description to the recording (the viewer's recording properties).
+
+        Parameters
+        ----------
+        properties : mapping group -> mapping key -> value
+            E.g. ``{"scenario": {...}, "controller": {...}, "metrics": {...}}``; each group is one
+            property entity (``/__properties/<group>``). Values are str, int, float or bool;
+            ``None`` values are left out.
+        name : str, optional
+            The recording's name shown in the viewer.
+        """
+        if not self.enabled or self._closed:
+            return
+        if self._columns is None:
+            self._start(())
+        rr = self._rr
+        if name:
+            self._rec.send_recording_name(name)
+        for group, values in properties.items():
+            clean = {k: v for k, v in values.items() if v is not None}
+            if clean:
+                self._rec.send_property(group, rr.AnyValues(**clean))
+
     # -- end ------------------------------------------------------------------------------------
 
     def close(self) -> Path | None:

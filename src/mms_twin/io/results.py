@@ -116,7 +116,8 @@ def write_json(path: str | os.PathLike[str], data: Any) -> Path:
 
 
 def write_trace(path: str | os.PathLike[str], trace: Mapping[str, npt.ArrayLike]) -> Path:
-    """Write trace columns as Parquet, float64, column order as given, atomically.
+    """Write trace columns as Parquet, float64, column order as given, atomically; each field's
+    metadata holds its ``unit`` (:func:`mms_twin.io.trace.column_unit`).
 
     Parameters
     ----------
@@ -130,7 +131,12 @@ def write_trace(path: str | os.PathLike[str], trace: Mapping[str, npt.ArrayLike]
     if len(lengths) > 1 or any(len(s) != 1 for s in lengths):
         shapes = {name: a.shape for name, a in arrays.items()}
         raise ValueError(f"trace columns must be 1-D and of equal length, got shapes {shapes}")
-    table = pa.table({name: pa.array(a, type=pa.float64()) for name, a in arrays.items()})
+    from mms_twin.io.trace import column_unit
+
+    schema = pa.schema(
+        [pa.field(name, pa.float64(), metadata={"unit": column_unit(name)}) for name in arrays]
+    )
+    table = pa.table({name: pa.array(a, type=pa.float64()) for name, a in arrays.items()}, schema=schema)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
     return Path(path)

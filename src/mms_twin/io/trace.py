@@ -18,7 +18,13 @@ Layout of the standard schema (one row per control tick, all float64, SI units):
     z1..z4                                 z_i = motor_angle_i/n - load_angle, rad, load side
     mesh1_torque..mesh4_torque             N·m, transmitted to the load, load side
     penetration                m, deepest tooth penetration in the last period
+    meas.load_angle, meas.load_velocity    rad, rad/s: what the controller saw (encoders, after faults)
+    meas.motor1_angle..meas.motor4_angle         rad, motor side, as sensed
+    meas.motor1_velocity..meas.motor4_velocity   rad/s, motor side, as sensed
     ctrl.<name>                the controller's ``signal_names``, in its order
+
+Every column's unit is in :func:`column_unit` and in ``trace.parquet``'s field metadata
+(``unit``; docs/contracts.md).
 
 Each per-motor quantity occupies four *adjacent* columns in motor order, so the loop can write a
 shape-(4,) array with one slice: ``row[i:i + 4] = motor_angles`` with
@@ -38,7 +44,10 @@ __all__ = [
     "BASE_COLUMNS",
     "CTRL_PREFIX",
     "MOTOR_QUANTITIES",
+    "CTRL_SIGNAL_UNITS",
+    "MEAS_PREFIX",
     "TraceBuffer",
+    "column_unit",
     "motor_columns",
     "standard_columns",
 ]
@@ -66,6 +75,49 @@ MOTOR_QUANTITIES: tuple[str, ...] = (
 
 CTRL_PREFIX = "ctrl."
 """Prefix of the controller's internal signals in the trace."""
+
+MEAS_PREFIX = "meas."
+"""Prefix of what the controller saw: the encoder readings (noise, quantisation, faults)."""
+
+MEAS_SCALARS: tuple[str, ...] = ("meas.load_angle", "meas.load_velocity")
+MEAS_MOTOR_QUANTITIES: tuple[str, ...] = ("meas.motor{i}_angle", "meas.motor{i}_velocity")
+
+_UNITS: dict[str, str] = {
+    "time": "s", "load_angle": "rad", "load_velocity": "rad/s", "reference": "rad",
+    "reference_velocity": "rad/s", "error": "rad", "envelope": "rad", "penetration": "m",
+    "angle": "rad", "velocity": "rad/s", "torque": "N·m", "bias": "N·m",
+}  # fmt: skip
+
+CTRL_SIGNAL_UNITS: dict[str, str] = {
+    # pid (docs/method.md §6); error = load_angle − reference like the trace's own error
+    "error": "rad", "error_rate": "rad/s", "integral": "rad·s", "command": "N·m", "saturated": "1",
+    # the DSC chain (docs/method.md §4; load-referred)
+    "e1": "rad", "e2": "rad/s", "e3": "rad", "e4": "rad/s",
+    "alpha1": "rad/s", "alpha1_filtered": "rad/s", "alpha1_rate": "rad/s²",
+    "alpha2": "rad", "alpha2_filtered": "rad", "alpha2_rate": "rad/s",
+    "alpha3": "rad/s", "alpha3_filtered": "rad/s", "alpha3_rate": "rad/s²",
+    "demand_torque": "N·m", "mesh_torque_estimate": "N·m", "load_friction_estimate": "N·m",
+    "motor_friction_estimate": "N·m", "wesn_load_weight_norm": "1", "wesn_motor_weight_norm": "1",
+    "common_command": "N·m", "bias_activation": "1", "bias_active": "1", "bias_preload": "N·m",
+    "bias_funnel_radius": "rad", "bias_funnel_clipped": "1",
+}  # fmt: skip
+"""Units of the built-in controllers' signals (``"1"``: dimensionless or a 0/1 flag)."""
+
+
+def column_unit(name: str) -> str:
+    """The unit of trace column ``name`` (SI, as in the module docstring).
+
+    ``"1"`` is dimensionless or a 0/1 flag; a plugin controller's signal not listed in
+    :data:`CTRL_SIGNAL_UNITS` is ``"unspecified"``.
+    """
+    if name.startswith(CTRL_PREFIX):
+        return CTRL_SIGNAL_UNITS.get(name[len(CTRL_PREFIX):], "unspecified")
+    base = name[len(MEAS_PREFIX):] if name.startswith(MEAS_PREFIX) else name
+    if base in _UNITS:
+        return _UNITS[base]
+    if base.startswith("z") and base[1:].isdigit():
+        return "rad"
+    return _UNITS.get(base.rsplit("_", 1)[-1], "unspecified")
 
 
 def motor_columns(pattern: str) -> tuple[str, ...]:
@@ -95,6 +147,9 @@ def standard_columns(signal_names: Sequence[str]) -> tuple[str, ...]:
     for pattern in MOTOR_QUANTITIES:
         columns.extend(motor_columns(pattern))
     columns.append("penetration")
+    columns.extend(MEAS_SCALARS)
+    for pattern in MEAS_MOTOR_QUANTITIES:
+        columns.extend(motor_columns(pattern))
     for name in signal_names:
         if not name:
             raise ValueError(f"controller.signal_names must be non-empty strings, got {name!r}")

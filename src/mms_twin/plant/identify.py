@@ -183,8 +183,9 @@ class IdentificationReport:
         )
         return "\n".join([
             f"gear ratio       n   = {lp.gear_ratio:.5f}  (declared {self.gear_ratio_declared:g})",
-            f"free play (load held) = [{fp}] mrad  (declared {self.free_play_declared * 1e3:.4f})",
-            f"backlash half-width a = {lp.backlash_half_width * 1e3:.4f} mrad",
+            f"free play 2α (load held) = [{fp}] mrad  (declared {self.free_play_declared * 1e3:.4f})",
+            f"half-width α = {lp.backlash_half_width * 1e3:.4f} mrad (free play 2α = "
+            f"{2 * lp.backlash_half_width * 1e3:.4f} mrad, load side)",
             f"mesh stiffness   k   = {lp.mesh_stiffness:.4g} N·m/rad (load-referred, one mesh; "
             f"offset {self.stiffness_offset * 1e6:.2f} µrad)",
             f"mesh damping     c   = {lp.mesh_damping:.4g} N·m·s/rad "

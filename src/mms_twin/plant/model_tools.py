@@ -69,7 +69,8 @@ def check(geometry: GearTrainSpec | None = None, *, seconds: float = 0.2) -> str
     model = build_model(g)
     lines.append(
         f"model: {model.nbody - 1} bodies, {model.ngeom} geoms, timestep {model.opt.timestep * 1e3:g} ms, "
-        f"n = {g.gear_ratio:g}, backlash {g.backlash_angle * 1e3:.4g} mrad (load side)"
+        f"n = {g.gear_ratio:g}, free play 2α = {g.backlash_angle * 1e3:.4g} mrad "
+        f"(half-width α = {g.backlash_half_width * 1e3:.4g} mrad, load side)"
     )
     if g == GearTrainSpec():
         if not DEFAULT_MODEL_PATH.exists():

@@ -114,6 +114,8 @@ def run_loop(
     i_motor_angle, i_motor_velocity = group("motor{}_angle"), group("motor{}_velocity")
     i_motor_torque, i_motor_bias = group("motor{}_torque"), group("motor{}_bias")
     i_backlash, i_mesh = group("z{}"), group("mesh{}_torque")
+    i_meas_load, i_meas_load_vel = col["meas.load_angle"], col["meas.load_velocity"]
+    i_meas_angle, i_meas_velocity = group("meas.motor{}_angle"), group("meas.motor{}_velocity")
     signal_names = controller.signal_names
     i_signals = np.array([col[f"ctrl.{name}"] for name in signal_names], dtype=np.intp)
     row = np.zeros(len(columns))
@@ -153,6 +155,10 @@ def run_loop(
             row[i_motor_bias] = out.bias_torque
             row[i_backlash] = state.backlash
             row[i_mesh] = state.mesh_torque
+            row[i_meas_load] = sensed.load_angle
+            row[i_meas_load_vel] = sensed.load_velocity
+            row[i_meas_angle] = sensed.motor_angles
+            row[i_meas_velocity] = sensed.motor_velocities
             sig = out.signals
             row[i_signals] = [sig[name] for name in signal_names]
             trace.append(row)

@@ -1,7 +1,8 @@
 """One scenario run end to end: build, loop, metrics, result files, recording.
 
 :func:`run_scenario` is what ``mms-twin run`` calls. It writes ``summary.json``,
-``trace.parquet`` and ``recording.rrd`` into the output directory (docs/contracts.md), keeps
+``trace.parquet``, ``recording.rrd`` and ``quicklook.png`` into the output directory
+(docs/contracts.md; ``[outputs]`` switches each but the summary off), keeps
 what was recorded when the plant diverges, and returns a :class:`RunOutcome` whose ``exit_code``
 follows the CLI contract (0 ok, 1 envelope violated under ``check``, 3 diverged; 130 when
 stopped by Ctrl-C, with the rows recorded until then written as for a divergence).
@@ -19,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from mms_twin.io.metrics import compute_metrics
-from mms_twin.io.results import versions, write_json, write_results
+from mms_twin.io.results import SUMMARY_FILE, TRACE_FILE, versions, write_json, write_trace
 from mms_twin.run.build import build_controller, design_model, make_plant, seeds
 from mms_twin.run.faults import FaultSchedule
 from mms_twin.run.loop import LoopResult, Signals, Termination, run_loop
@@ -78,6 +79,23 @@ def _bound_checks(scenario: Scenario, metrics: dict[str, float]) -> dict[str, di
     }
 
 
+def _recording_properties(scenario: Scenario, metrics: dict[str, Any], termination: str) -> dict[str, dict[str, Any]]:
+    """What the Rerun recording says about itself: scenario, controller, headline and all metrics."""
+    import json
+
+    params = scenario.resolved()["controllers"].get(scenario.controller, {})
+    return {
+        "scenario": {
+            "name": scenario.name, "description": scenario.description, "plant": scenario.plant.kind,
+            "seed": scenario.seed, "duration_s": scenario.duration,
+            "reference": scenario.reference.kind, "termination": termination,
+            "resolved_json": json.dumps(scenario.resolved(), sort_keys=True),
+        },
+        "controller": {"name": scenario.controller, "params_json": json.dumps(params, sort_keys=True)},
+        "metrics": {k: (float(v) if v is not None else None) for k, v in metrics.items()},
+    }  # fmt: skip
+
+
 def run_scenario(
     scenario: Scenario,
     *,
@@ -124,9 +142,7 @@ def run_scenario(
         plant, controller, signals, rng=plant_rng, faults=FaultSchedule(scenario.faults),
         on_chunk=on_chunk, chunk_ticks=chunk_ticks,
     )
-    if sink is not None:
-        sink.close()
-    wall_time = time.perf_counter() - wall_start
+    loop_time = time.perf_counter() - wall_start
     progress.close()
 
     trace = result.trace.as_dict()
@@ -136,11 +152,18 @@ def run_scenario(
         steady_start=scenario.check.steady_start,
         control_period=scenario.control_period,
     )
+    close_start = time.perf_counter()
+    if sink is not None:
+        sink.set_properties(_recording_properties(scenario, metrics, result.termination.value),
+                            name=f"{scenario.name} · {scenario.controller} · seed {scenario.seed}")
+        sink.close()
+    wall_time = loop_time + (time.perf_counter() - close_start)  # the loop and the recording
     completed = result.termination is Termination.COMPLETED
     envelope_ok = completed and metrics["envelope_violation_fraction"] == 0.0
     bound_checks = _bound_checks(scenario, metrics)
     checks_ok = envelope_ok and all(c["ok"] for c in bound_checks.values())
     sim_time = result.ticks * scenario.control_period
+    quicklook = scenario.outputs.quicklook and scenario.outputs.trace and result.ticks > 1
     summary: dict[str, Any] = {
         "scenario_name": scenario.name,
         "controller": scenario.controller,
@@ -162,6 +185,7 @@ def run_scenario(
             "summary": "summary.json",
             "trace": "trace.parquet" if scenario.outputs.trace else None,
             "recording": "recording.rrd" if scenario.outputs.recording else None,
+            "quicklook": "quicklook.png" if quicklook else None,
         },
         # how to regenerate this run: the given command line, else re-run the resolved scenario
         "command": command or f"mms-twin run {shlex.quote(str(out_dir / 'summary.json'))} "
@@ -170,9 +194,17 @@ def run_scenario(
         "scenario": scenario.resolved(),
     }
     if scenario.outputs.trace:
-        write_results(out_dir, summary=summary, trace=trace)
-    else:
-        write_json(out_dir / "summary.json", summary)
+        write_trace(out_dir / TRACE_FILE, trace)
+        if quicklook:
+            from mms_twin.io.quicklook import write_quicklook
+
+            write_quicklook(
+                out_dir / "quicklook.png", trace, backlash_half_width=design.backlash_half_width,
+                steady_start=scenario.check.steady_start,
+                title=f"{scenario.name}: {scenario.controller} on {scenario.plant.kind}, seed {scenario.seed} "
+                f"({result.termination.value})",
+            )
+    write_json(out_dir / SUMMARY_FILE, summary)  # last: a summary next to a trace means it is whole
 
     if result.termination is Termination.DIVERGED:
         code = EXIT_DIVERGED

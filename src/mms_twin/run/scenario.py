@@ -120,6 +120,7 @@ class OutputsConfig(BaseModel):
     model_config = _MODEL
     trace: bool = Field(True, description="write trace.parquet (one row per control tick)")
     recording: bool = Field(True, description="write recording.rrd for the Rerun viewer")
+    quicklook: bool = Field(True, description="write quicklook.png (error, z_i/alpha, motor torques; needs trace)")
     display_rate: float = Field(30.0, gt=0, description="3D view frame rate, Hz")
 
 
