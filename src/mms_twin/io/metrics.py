@@ -17,12 +17,93 @@ import numpy.typing as npt
 
 from mms_twin.io.trace import motor_columns
 
-__all__ = ["REVERSAL_WINDOW", "compute_metrics", "reversal_indices"]
+__all__ = ["MIN_HOLD", "REVERSAL_WINDOW", "SETTLE_BAND_FRACTION", "compute_metrics", "reversal_indices", "step_responses"]
 
 REVERSAL_WINDOW = 0.2
 """s, how long after a reversal of dy_d/dt its peak error is looked for (issue 4)."""
 
 _Array = npt.NDArray[np.float64]
+
+MIN_HOLD = 0.1
+"""s: a stretch of zero reference velocity at least this long is a hold; a move into a hold is a step."""
+
+SETTLE_BAND_FRACTION = 0.1
+"""Settling band of the step metrics as a fraction of the backlash half-width α (0.1 mrad by default)."""
+
+
+def step_responses(
+    trace: Mapping[str, npt.ArrayLike], *, settle_band: float, min_hold: float = MIN_HOLD
+) -> list[dict[str, float | None]]:
+    """Step metrics of every move into a hold (positioning references: ``scurve``, ``ramp_hold``).
+
+    A *move* is a maximal run of ticks with nonzero reference velocity followed by a *hold* of
+    at least ``min_hold`` s of exactly zero velocity (the hold ends at the next move or the end
+    of the trace). With Δ = y_d(hold) − y_d(before the move) and e = θ_m − y_d, per move:
+
+    - ``overshoot``: max over the move and its hold of sign(Δ)·(θ_m − y_d(hold)) / |Δ|, at least 0
+      (a fraction of the step);
+    - ``settling_time``: s from the move's start (the step command) until the load stays within
+      ``settle_band`` of y_d(hold) to the end of the hold (at least the reference's own move
+      time); ``None`` if it is outside the band at the hold's last tick (not settled);
+    - ``steady_error``: |mean e| over the last quarter of the hold, rad.
+
+    Also ``start`` and ``arrival`` (s) and ``size`` Δ (rad).
+    """
+    time = np.asarray(trace["time"], dtype=np.float64)
+    ref = np.asarray(trace["reference"], dtype=np.float64)
+    ref_v = np.asarray(trace["reference_velocity"], dtype=np.float64)
+    load = np.asarray(trace["load_angle"], dtype=np.float64)
+    error = np.asarray(trace["error"], dtype=np.float64)
+    n = time.size
+    if n < 2:
+        return []
+    moving = ref_v != 0
+    # boundaries of runs of equal `moving`
+    change = np.flatnonzero(moving[1:] != moving[:-1]) + 1
+    starts = np.concatenate([[0], change])
+    stops = np.concatenate([change, [n]])
+    out: list[dict[str, float | None]] = []
+    for k, (a, b) in enumerate(zip(starts, stops)):
+        if not moving[a] or k + 1 >= len(starts):
+            continue
+        h0, h1 = starts[k + 1], stops[k + 1]  # the hold after this move
+        if time[h1 - 1] - time[h0] + (time[1] - time[0]) < min_hold - 1e-12:
+            continue
+        before = ref[a - 1] if a > 0 else ref[a]
+        target = ref[h0]
+        size = float(target - before)
+        if abs(size) <= 1e-12:
+            continue
+        window = slice(a, h1)
+        over = np.sign(size) * (load[window] - target) / abs(size)
+        over = over[np.isfinite(over)]
+        e_hold = error[h0:h1]
+        off_target = np.abs(load[a:h1] - target)
+        outside = np.flatnonzero(~(off_target < settle_band))
+        if outside.size == 0:
+            settling: float | None = 0.0
+        elif outside[-1] == off_target.size - 1:
+            settling = None
+        else:
+            settling = float(time[a + outside[-1] + 1] - time[a])
+        tail = e_hold[-max(1, e_hold.size // 4):]
+        tail = tail[np.isfinite(tail)]
+        out.append({
+            "start": float(time[a]), "arrival": float(time[h0]), "size": size,
+            "overshoot": float(max(0.0, over.max())) if over.size else None,
+            "settling_time": settling,
+            "steady_error": float(abs(tail.mean())) if tail.size else None,
+        })  # fmt: skip
+    return out
+
+
+def _worst(steps: list[dict[str, float | None]], key: str) -> float | None:
+    """Largest value of ``key`` over moves; ``None`` without moves, or if any move has ``None``
+    (for the settling time: a move that did not settle)."""
+    if not steps:
+        return None
+    values = [s[key] for s in steps]
+    return None if any(v is None for v in values) else float(max(values))  # type: ignore[type-var]
 
 
 def reversal_indices(reference_velocity: npt.ArrayLike) -> npt.NDArray[np.intp]:
@@ -89,7 +170,8 @@ def compute_metrics(
     steady_start: float,
     control_period: float,
     reversal_window: float = REVERSAL_WINDOW,
-) -> dict[str, float]:
+    settle_band: float | None = None,
+) -> dict[str, float | None]:
     """Metrics of one run (docs/method.md §7), as plain finite floats in SI units.
 
     Parameters
@@ -106,6 +188,8 @@ def compute_metrics(
         T, s, weight of each tick in the time integrals.
     reversal_window : float, optional
         s, window after each reversal of dy_d/dt searched for the peak error (default 0.2 s).
+    settle_band : float, optional
+        rad, settling band of the step metrics (default :data:`SETTLE_BAND_FRACTION` · alpha).
 
     Returns
     -------
@@ -129,7 +213,11 @@ def compute_metrics(
         backlash band"; 2 per reversal of the drive is the least a train without bias needs);
         ``max_penetration`` (m, 0 without the column); ``duration`` (s, n·T);
         ``nonfinite_ticks``: ticks with a non-finite error (left out of every metric).
-        A metric without data (no reversal, empty steady window, empty trace) is 0.0.
+        A metric without data (no reversal, empty steady window, empty trace) is 0.0, except
+        the step metrics (:func:`step_responses`, the worst move; ``None`` when the reference
+        has no move into a hold): ``step_count``, ``step_overshoot`` (fraction of the step),
+        ``step_settling_time`` (s after the move starts, band ``settle_band``; ``None``
+        also when a move did not settle), ``step_steady_error`` (rad).
 
     Raises
     ------
@@ -185,6 +273,17 @@ def compute_metrics(
     penetration = np.asarray(trace["penetration"], dtype=np.float64) if "penetration" in trace else np.zeros(0)
     penetration = penetration[np.isfinite(penetration)]
 
+    needs = ("reference", "load_angle")
+    steps = (
+        step_responses(trace, settle_band=SETTLE_BAND_FRACTION * backlash_half_width if settle_band is None else settle_band)
+        if all(k in trace for k in needs) else []
+    )
+    step = {
+        "step_count": float(len(steps)) if steps else None,
+        "step_overshoot": _worst(steps, "overshoot"),
+        "step_settling_time": _worst(steps, "settling_time"),
+        "step_steady_error": _worst(steps, "steady_error"),
+    }
     return {
         "rms_error": _rms(e_ok),
         "max_abs_error": _max_abs(e_ok),
@@ -204,4 +303,5 @@ def compute_metrics(
         "max_penetration": float(penetration.max()) if penetration.size else 0.0,
         "duration": n * dt,
         "nonfinite_ticks": float(n - n_ok),
+        **step,
     }
