@@ -150,6 +150,7 @@ def write_comparison(
     command: str,
     note: str = "",
     spread: Mapping[str, Mapping[str, Mapping[str, float]]] | None = None,
+    steady_start: float = 0.0,
 ) -> dict[str, Path]:
     """Write the comparison files for one scenario run with several controllers.
 
@@ -171,6 +172,9 @@ def write_comparison(
     spread : mapping controller -> metric -> {mean, std, min, max}, optional
         With several seeds: a second table of the headline metrics' spread (:func:`spread_table`),
         and error bars (min–max) on ``metrics.png``.
+    steady_start : float, optional
+        s; the signed error panels of ``error.png`` share y-limits fitted to the error after
+        this time (and ρ∞), the start-up transient clipped and its peak noted.
 
     Returns
     -------
@@ -197,7 +201,7 @@ def write_comparison(
     with atomic_path(out / "comparison.md") as tmp:
         tmp.write_text(md, encoding="utf-8")
     paths["markdown"] = out / "comparison.md"
-    paths["error_plot"] = _save(_error_figure(traces, scenario_name), out / "error.png")
+    paths["error_plot"] = _save(_error_figure(traces, scenario_name, steady_start), out / "error.png")
     paths["reversal_plot"] = _save(_reversal_figure(traces, scenario_name, backlash_half_width), out / "reversal.png")
     paths["metrics_plot"] = _save(_metrics_figure(metrics, scenario_name, spread), out / "metrics.png")
     return paths
@@ -229,7 +233,7 @@ def _binned_peak(
     t: npt.NDArray[np.float64], x: npt.NDArray[np.float64], bins: int = 600
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Max of ``x`` over ~``bins`` equal groups of samples (readable on a log axis; keeps peaks)."""
-    per = max(1, t.size // bins)
+    per = _bin_size(t.size, bins)
     m = (t.size // per) * per
     if m == 0:
         return t, x
@@ -237,35 +241,60 @@ def _binned_peak(
     return t[:m].reshape(-1, per)[:, 0], peak
 
 
-def _error_figure(traces: Mapping[str, _Trace], scenario_name: str) -> Any:
-    """Top: |e| of every controller on a log axis against the envelope. Below: signed e each."""
+def _bin_size(n: int, bins: int = 600) -> int:
+    """Samples per bin of :func:`_binned_peak`."""
+    return max(1, n // bins)
+
+
+def _error_figure(traces: Mapping[str, _Trace], scenario_name: str, steady_start: float = 0.0) -> Any:
+    """Top: peak |e| per bin of every controller on a log axis against the envelope (bin width
+    in the label). Below: signed e each, on shared y-limits fitted to the steady window."""
     n = len(traces)
     fig = _figure(10.0, 2.6 + 1.7 * n)
     axes = fig.subplots(n + 1, 1, sharex=True, gridspec_kw={"height_ratios": [1.6] + [1.0] * n})
     top = axes[0]
     first = next(iter(traces.values()))
+    t0 = first["time"]
+    period = float(t0[1] - t0[0]) if t0.size > 1 else 0.0
+    width = _bin_size(t0.size) * period
     top.plot(first["time"], first["envelope"] * 1e3, color="k", ls="--", lw=1.2, label="envelope ρ")
     for k, (name, tr) in enumerate(traces.items()):
         t_bin, peak = _binned_peak(tr["time"], np.abs(tr["error"]) * 1e3)
         top.plot(t_bin, np.where(peak > 0, peak, np.nan), color=_color(k), lw=1.2, label=name)
     top.set_yscale("log")
-    top.set_ylabel("peak |e| per bin (mrad)")
+    top.set_ylabel(f"peak |e| per {width * 1e3:.3g} ms bin\n(mrad)")
     top.set_title(f"{scenario_name}: tracking error", loc="left")
     # Above the axes, so it never hides the curves.
     top.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncols=min(n + 1, 6), fontsize=8, frameon=False)
     top.grid(True, which="both", alpha=0.3)
+    # one y-range for every controller: the steady error (t >= steady_start) or rho_inf
+    span = 0.0
+    for tr in traces.values():
+        e = tr["error"] * 1e3
+        sel = np.isfinite(e) & (tr["time"] >= steady_start)
+        if sel.any():
+            span = max(span, float(np.max(np.abs(e[sel]))))
+        env = tr["envelope"][np.isfinite(tr["envelope"])] * 1e3
+        if env.size:
+            span = max(span, float(env.min()))
+    span = 1.15 * (span or 1.0)
     for k, (ax, (name, tr)) in enumerate(zip(axes[1:], traces.items())):
         t, env = tr["time"], tr["envelope"] * 1e3
         ax.fill_between(t, -env, env, color="0.9", lw=0)
         ax.plot(t, env, color="0.5", ls="--", lw=0.8)
         ax.plot(t, -env, color="0.5", ls="--", lw=0.8)
         ax.plot(t, tr["error"] * 1e3, color=_color(k), lw=0.9)
-        e = tr["error"][np.isfinite(tr["error"])] * 1e3
-        span = max(float(np.max(np.abs(e))) if e.size else 0.0, float(np.nanmin(env)) if env.size else 0.0)
-        ax.set_ylim(-1.15 * span or -1, 1.15 * span or 1)  # fit the error, not the envelope's start
+        ax.set_ylim(-span, span)
+        e = np.abs(tr["error"][np.isfinite(tr["error"])]) * 1e3
+        if e.size and e.max() > span:
+            ax.text(0.005, 0.95, f"clipped: start-up peak |e| {e.max():.3g} mrad", transform=ax.transAxes,
+                    va="top", fontsize=7, color="0.3")
+        if steady_start > 0:
+            ax.axvline(steady_start, color="0.5", lw=0.7, ls="-.")
         ax.set_ylabel(f"{name}\ne (mrad)")
         ax.grid(True, alpha=0.3)
-    axes[-1].set_xlabel("time (s)")
+    axes[-1].set_xlabel("time (s)" + (f"; same e-scale in every panel, fitted to t ≥ {steady_start:g} s"
+                                      if steady_start > 0 else ""))
     return fig
 
 
@@ -279,13 +308,20 @@ def _first_reversal_window(trace: _Trace, before: float = 0.1, after: float = 0.
     return tr - before, tr + after, tr
 
 
+_MOTOR_STYLES = ("-", "--", "-.", ":")
+_MOTOR_WIDTHS = (2.6, 2.0, 1.5, 1.1)  # widest first, drawn under the others: all four show
+
+
 def _reversal_figure(traces: Mapping[str, _Trace], scenario_name: str, alpha: float) -> Any:
-    """Per controller: four torques with dashed bias parts, and z_i with ±alpha, near a reversal."""
+    """Per controller: four torques with pale bias parts, and z_i with ±alpha, near a reversal.
+
+    Motors differ by colour, line style and width (identical pinions overlap otherwise); every
+    row shares the y-scales of the rows above; the legend sits above the axes."""
     n = len(traces)
     first = next(iter(traces.values()))
     lo, hi, t_rev = _first_reversal_window(first)
-    fig = _figure(11.0, 1.2 + 2.1 * n)
-    axes = np.atleast_2d(fig.subplots(n, 2, sharex=True, squeeze=False))
+    fig = _figure(11.0, 1.6 + 2.1 * n)
+    axes = np.atleast_2d(fig.subplots(n, 2, sharex=True, sharey="col", squeeze=False))
     where = f"first reversal of dy_d/dt at t = {t_rev:.3f} s" if t_rev is not None else "no reversal: run start"
     fig.suptitle(f"{scenario_name}: around the {where}")
     torque_cols, bias_cols, z_cols = (motor_columns(p) for p in ("motor{i}_torque", "motor{i}_bias", "z{i}"))
@@ -294,10 +330,12 @@ def _reversal_figure(traces: Mapping[str, _Trace], scenario_name: str, alpha: fl
         sel = (t >= lo) & (t <= hi)
         ax_u, ax_z = axes[row]
         for i in range(4):
-            c = _MOTOR_COLORS[i]
-            ax_u.plot(t[sel], tr[torque_cols[i]][sel], color=c, lw=1.1, label=f"motor{i + 1}")
-            ax_u.plot(t[sel], tr[bias_cols[i]][sel], color=c, lw=0.9, ls="--")
-            ax_z.plot(t[sel], tr[z_cols[i]][sel] * 1e3, color=c, lw=1.1)
+            c, ls, lw = _MOTOR_COLORS[i], _MOTOR_STYLES[i], _MOTOR_WIDTHS[i]
+            ax_u.plot(t[sel], tr[torque_cols[i]][sel], color=c, lw=lw, ls=ls, label=f"motor{i + 1}")
+            bias = tr[bias_cols[i]][sel]
+            if np.any(bias != 0):
+                ax_u.plot(t[sel], bias, color=c, lw=lw + 1.5, ls=ls, alpha=0.3)
+            ax_z.plot(t[sel], tr[z_cols[i]][sel] * 1e3, color=c, lw=lw, ls=ls)
         for sign in (1, -1):
             ax_z.axhline(sign * alpha * 1e3, color="k", ls=":", lw=1.0)
         ax_z.axhspan(-alpha * 1e3, alpha * 1e3, color="0.92", lw=0)
@@ -308,9 +346,9 @@ def _reversal_figure(traces: Mapping[str, _Trace], scenario_name: str, alpha: fl
         ax_u.set_ylabel(f"{name}\ntorque (N·m)")
         ax_z.set_ylabel("z_i (mrad)")
         if row == 0:
-            ax_u.set_title("motor torque (solid) and its bias part (dashed), motor side", fontsize=9)
+            ax_u.set_title("motor torque; its bias part wide and pale (motor side)", fontsize=9)
             ax_z.set_title(f"backlash z_i, load side; band ±α = ±{alpha * 1e3:.3g} mrad shaded", fontsize=9)
-            ax_u.legend(loc="upper right", ncols=4, fontsize=7)
+            fig.legend(*ax_u.get_legend_handles_labels(), loc="outside lower center", ncols=4, fontsize=8, frameon=False)
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
     return fig

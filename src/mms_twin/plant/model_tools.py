@@ -32,15 +32,19 @@ def render(
     width: int = 640,
     height: int = 480,
 ) -> Path:
-    """Render the gear train at rest (MuJoCo's default free camera) to a PNG file.
+    """Render the gear train at rest to a PNG file, framed to the whole train, labelled.
 
-    Needs an OpenGL context: a display, or ``MUJOCO_GL=egl``/``osmesa`` set before MuJoCo is
-    imported (``mms-twin model render`` sets ``egl`` when there is no display). Raises
-    RuntimeError saying so when none can be made.
+    The camera looks at the model's centre from above at an angle, at a distance fitted to its
+    extent (so no pinion is cropped); the load gear and each motor's pinion are labelled at the
+    projection of their body origins. Needs an OpenGL context: a display, or ``MUJOCO_GL=egl``/
+    ``osmesa`` set before MuJoCo is imported (``mms-twin model render`` sets ``egl`` when there is
+    no display). Raises RuntimeError saying so when none can be made.
     """
-    from matplotlib.image import imsave
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    model = build_model(GearTrainSpec() if geometry is None else geometry)
+    g = GearTrainSpec() if geometry is None else geometry
+    model = build_model(g)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     try:
@@ -49,12 +53,55 @@ def render(
         raise RuntimeError(
             f"no OpenGL context for rendering ({err}); set MUJOCO_GL=egl or osmesa, or run with a display"
         ) from None
+    camera = mujoco.MjvCamera()
+    camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+    bodies = {name: int(model.jnt_bodyid[model.joint(name).id]) for name in (LOAD_NAME, *MOTOR_NAMES)}
+    points = np.array([data.xpos[b] for b in bodies.values()])
+    centre = points.mean(axis=0)
+    reach = float(np.max(np.linalg.norm(points - centre, axis=1))) + g.pinion_pitch_radius + g.module
+    camera.lookat[:] = centre
+    camera.elevation, camera.azimuth = -60.0, 90.0
+    fovy = math.radians(float(model.vis.global_.fovy))
+    aspect = min(1.0, width / height)
+    camera.distance = 1.3 * reach / (math.tan(fovy / 2) * aspect)
     with renderer:
-        renderer.update_scene(data)
+        renderer.update_scene(data, camera=camera)
         image = renderer.render()
+        cam = renderer.scene.camera[0]
+        pos, fwd, up = np.array(cam.pos), np.array(cam.forward), np.array(cam.up)
+    right = np.cross(fwd, up)
+    tan_half = math.tan(fovy / 2)
+
+    def pixel(x: np.ndarray) -> tuple[float, float]:
+        """Pinhole projection with MuJoCo's vertical field of view (pixels, origin top left)."""
+        d = x - pos
+        depth = float(d @ fwd)
+        u = float(d @ right) / depth / (tan_half * width / height)
+        v = float(d @ up) / depth / tan_half
+        return (u + 1) / 2 * width, (1 - v) / 2 * height
+
+    fig = Figure(figsize=(width / 100, height / 100), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.imshow(image)
+    ax.set_axis_off()
+    labels = {LOAD_NAME: f"load gear ({g.load_teeth} teeth)"}
+    labels.update({m: f"{m} ({g.pinion_teeth}-tooth pinion)" for m in MOTOR_NAMES})
+    cx, cy = pixel(centre)
+    for name, b in bodies.items():
+        x, y = pixel(data.xpos[b])
+        dx, dy = x - cx, y - cy
+        norm = math.hypot(dx, dy)
+        # pinion labels outside the train, pointing at their pinion; the load's at its centre
+        offset = (0.0, 0.0) if norm < 1 else (28 * dx / norm, -28 * dy / norm)
+        ax.annotate(labels[name], (x, y), xytext=offset, textcoords="offset points", ha="center", va="center",
+                    arrowprops=None if norm < 1 else dict(arrowstyle="-", color="white", lw=0.6),
+                    fontsize=8, color="white", bbox=dict(boxstyle="round,pad=0.2", fc="black", alpha=0.6, lw=0))
+    ax.text(0.01, 0.01, f"n = {g.gear_ratio:g}, free play 2α = {g.backlash_angle * 1e3:.3g} mrad (load side)",
+            transform=ax.transAxes, fontsize=8, color="white", va="bottom")
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    imsave(target, image)
+    fig.savefig(target, format="png")
     return target
 
 

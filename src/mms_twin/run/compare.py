@@ -102,6 +102,7 @@ def write_report(
         command=command,
         note=note,
         spread=spread,
+        steady_start=float((first_summary.get("scenario") or {}).get("check", {}).get("steady_start", 0.0)),
     )
 
 
