@@ -34,7 +34,8 @@ def test_sine_error_matches_analytic_rms_iae_and_max():
     assert m["rms_error"] == pytest.approx(amplitude / np.sqrt(2), rel=1e-6)
     assert m["iae"] == pytest.approx(2 * amplitude / np.pi * duration, rel=1e-4)
     assert m["max_abs_error"] == pytest.approx(amplitude, rel=1e-4)
-    assert all(isinstance(v, float) and np.isfinite(v) for v in m.values())
+    assert all(isinstance(v, float) and np.isfinite(v) for k, v in m.items() if not k.startswith("step_"))
+    assert all(m[k] is None for k in m if k.startswith("step_")), "a sine has no step: step metrics are null"
 
 
 def test_steady_window_excludes_the_transient():
@@ -110,12 +111,13 @@ def test_nonfinite_tail_is_ignored_not_propagated():
     error[-1] = np.nan
     m = metrics(make_trace(n, error=error))
     assert m["rms_error"] == pytest.approx(1e-3) and m["nonfinite_ticks"] == 1.0
-    assert all(np.isfinite(v) for v in m.values())
+    assert all(np.isfinite(v) for k, v in m.items() if not k.startswith("step_"))
 
 
 def test_empty_trace_gives_zeros():
     m = metrics(make_trace(0))
-    assert all(v == 0.0 for v in m.values())
+    assert all(v == 0.0 for k, v in m.items() if not k.startswith("step_"))
+    assert all(m[k] is None for k in m if k.startswith("step_"))
 
 
 def test_bad_control_period_rejected():

@@ -57,9 +57,13 @@ def _add_override_args(p: argparse.ArgumentParser) -> None:
 
 def _overrides(args: argparse.Namespace) -> dict:
     """The dotted-key overrides of --set/--duration/--seed, in the order given (the last wins)."""
-    from mms_twin.run.overrides import parse_assignment
+    from mms_twin.run.overrides import OverrideError, parse_assignment
+    from mms_twin.run.scenario import ScenarioError
 
-    out = dict(parse_assignment(text) for text in args.overrides)
+    try:
+        out = dict(parse_assignment(text) for text in args.overrides)
+    except OverrideError as err:
+        raise ScenarioError("--set", err.key, err.expected) from None
     if args.duration is not None:
         out["duration"] = args.duration
     if args.seed is not None:
