@@ -103,7 +103,7 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
         print(f"  {s['message']}; the files hold what was recorded until then", file=sys.stderr)
     print(_run_summary_lines(s, steady_start=scenario.check.steady_start))
     for key, c in s["bound_checks"].items():
-        print(f"  {key} {c['value']:.3e} <= {c['bound']:.3e}: {'ok' if c['ok'] else 'FAILED'}")
+        print(f"  check {key} {c['value'] * 1e3:.3g} mrad <= {c['bound'] * 1e3:.3g} mrad: {'ok' if c['ok'] else 'FAILED'}")
     files = [f for f in s["files"].values() if f]
     print(f"results in {out_dir}/: {', '.join(files)}")
     if s["files"]["recording"]:

@@ -118,6 +118,13 @@ def write_quicklook(
         if np.any(bias != 0):
             tb, bb = decimate(t, bias)
             ax_u.plot(tb, bb, color=c, ls=ls, lw=1.6, alpha=0.45)
+    torques = np.stack([np.asarray(trace[c], dtype=float) for c in motor_columns("motor{i}_torque")])
+    steady_u = torques[:, steady][np.isfinite(torques[:, steady])]
+    if steady_u.size and np.nanmax(np.abs(torques)) > 1.5 * np.max(np.abs(steady_u)) > 0:
+        u_span = 1.3 * float(np.max(np.abs(steady_u)))
+        ax_u.set_ylim(-u_span, u_span)
+        ax_u.text(0.005, 0.97, f"start-up clipped: peak {np.nanmax(np.abs(torques)):.3g} N·m",
+                  transform=ax_u.transAxes, va="top", fontsize=8, color="0.3")
     ax_u.set_ylabel("motor torque (N·m, motor side)\nthick pale: bias part")
     ax_u.set_xlabel("time (s)")
     ax_u.legend(loc="upper right", fontsize=8, ncols=4)
