@@ -404,6 +404,12 @@ def _run_dirs(paths: Sequence[str]) -> list[Path]:
             found.append(p)
             continue
         inner = sorted(d.parent for d in [*p.glob("*/summary.json"), *p.glob("*/*/summary.json")])
+        order = []
+        if (p / "comparison.json").is_file():  # a compare folder: keep its controller order
+            import json
+
+            order = list(json.loads((p / "comparison.json").read_text(encoding="utf-8")))
+        inner.sort(key=lambda d: order.index(d.relative_to(p).parts[0]) if d.relative_to(p).parts[0] in order else len(order))
         if not inner:
             raise FileNotFoundError(2, "no such run folder", f"{text}: summary.json")
         found.extend(inner)
@@ -487,9 +493,21 @@ def _version() -> str:
         return __version__
 
 
+class _VersionAction(argparse.Action):
+    """``--version``: prints ``mms-twin X.Y.Z`` and exits 0 (the version looked up only then)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):  # noqa: A002
+        super().__init__(option_strings, dest=dest, default=default, nargs=0,
+                         help=help or "print the version and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"mms-twin {_version()}")
+        parser.exit()
+
+
 def _add_usability_parsers(parser: argparse.ArgumentParser, sub) -> None:
     """--version, ``report``, ``list``, and examples/allowed values/exit codes on every --help."""
-    parser.add_argument("--version", action="version", version=f"mms-twin {_version()}")
+    parser.add_argument("--version", action=_VersionAction)
     p = sub.add_parser("report", help="comparison table and plots from existing run folders (no re-simulation)")
     p.add_argument("runs", nargs="+", metavar="RUN_DIR",
                    help="run folders (holding summary.json and trace.parquet), or a folder of them "
@@ -501,8 +519,15 @@ def _add_usability_parsers(parser: argparse.ArgumentParser, sub) -> None:
     p.set_defaults(func=_cmd_list)
 
     def decorate(p: argparse.ArgumentParser, command: str) -> None:
+        # the epilog imports the registry: build it only when help is shown (validate stays fast)
         p.formatter_class = argparse.RawDescriptionHelpFormatter
-        p.epilog = _epilog(command)
+        plain = p.format_help
+
+        def format_help() -> str:
+            p.epilog = _epilog(command)
+            return plain()
+
+        p.format_help = format_help  # type: ignore[method-assign]
 
     decorate(parser, "")
     for name, p in sub.choices.items():

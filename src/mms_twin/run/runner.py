@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from mms_twin.io.metrics import compute_metrics
+from mms_twin.io.metrics import SETTLE_BAND_FRACTION, compute_metrics, step_responses
 from mms_twin.io.results import SUMMARY_FILE, TRACE_FILE, versions, write_json, write_trace
 from mms_twin.run.build import build_controller, design_model, make_plant, seeds
 from mms_twin.run.faults import FaultSchedule
@@ -175,6 +175,8 @@ def run_scenario(
         "checks_ok": checks_ok,
         "bound_checks": bound_checks,
         "metrics": metrics,
+        # per move of a positioning reference (io/metrics.py step_responses); [] for a sine
+        "steps": step_responses(trace, settle_band=SETTLE_BAND_FRACTION * design.backlash_half_width),
         "sim_time_s": sim_time,
         "wall_time_s": wall_time,
         "real_time_factor": sim_time / wall_time if wall_time > 0 else None,
