@@ -116,7 +116,9 @@ def _run_summary_lines(summary: dict, *, steady_start: float) -> str:
     from mms_twin.io.report import format_value, headline_items
 
     m = summary["metrics"]
-    head = ", ".join(f"{label} {value}{unit}" for label, value, unit in headline_items(m))
+    items = [f"{label} {value}{unit}" for label, value, unit in headline_items(m)]
+    # RMS and max over the steady window; reversal peak, flank changes, bias impulse over the run
+    head = f"{', '.join(items[:2])}; {', '.join(items[2:])}"
     steady = (f"  steady (t >= {steady_start:g} s): {head}\n" if summary["sim_time_s"] > steady_start
               else f"  no steady window: the run ends before t = {steady_start:g} s (check.steady_start)\n")
     return (
