@@ -25,7 +25,7 @@ def test_the_default_scenario_is_marked_for_ci():
 @pytest.mark.ci_envelope
 @pytest.mark.parametrize("path", CI_SCENARIOS, ids=lambda p: p.stem)
 def test_ci_scenario_stays_inside_its_envelope(path, tmp_path):
-    scenario = load_scenario(path)
+    scenario = load_scenario(path, overrides={"outputs.quicklook": False})  # the picture is not checked here
     outcome = run_scenario(scenario, out_dir=tmp_path, check=True, quiet=True)
     s = outcome.summary
     assert s["termination"] == "completed", s["message"]

@@ -61,6 +61,7 @@ def write_scenario(
     recording: bool = True,
     extra_plant: str = "",
     extra: str = "",
+    quicklook: bool = False,
 ) -> Path:
     """A tiny scenario TOML: a 1 Hz sine (one reversal of dy_d/dt at 0.25 s) for ``duration``."""
     sensors = "[plant.sensors]\nmotor_noise_std = 2.0e-4\nload_noise_std = 5.0e-5\n" if noise else ""
@@ -69,6 +70,7 @@ def write_scenario(
         f'{extra}\n[plant]\nkind = "{plant}"\n{extra_plant}\n{sensors}'
         '[reference]\nkind = "sine"\namplitude = 0.2\nfrequency = 1.0\n'
         f"[outputs]\nrecording = {'true' if recording else 'false'}\n"
+        f"quicklook = {'true' if quicklook else 'false'}\n"  # ~1 s of matplotlib per run: on where checked
     )
     path = directory / f"{name}.toml"
     path.write_text(text)
@@ -119,7 +121,7 @@ def one_error_line(stderr: str) -> str:
 def twin_run(tmp_path_factory):
     """A 0.5 s twin run with encoder noise: (exit code, stdout, out dir, scenario path)."""
     base = tmp_path_factory.mktemp("twin")
-    path = write_scenario(base, "tiny_twin", plant="twin", noise=True)
+    path = write_scenario(base, "tiny_twin", plant="twin", noise=True, quicklook=True)
     out = base / "out"
     code, stdout, _ = cli("run", path, "--out", out, "--quiet")
     return code, stdout, out, path

@@ -146,7 +146,7 @@ def test_compare_over_seeds_shows_the_spread(tmp_path):
 
 
 def test_run_writes_a_quicklook_png_and_the_switch_turns_it_off(tmp_path):
-    path = tiny(tmp_path, duration=0.3)
+    path = tiny(tmp_path, duration=0.3, quicklook=True)
     assert cli("run", path, "--out", tmp_path / "on", "--quiet")[0] == 0
     png = tmp_path / "on" / "quicklook.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000

@@ -76,9 +76,10 @@ def write_quicklook(
     t = np.asarray(trace["time"], dtype=float)
     e = np.asarray(trace["error"], dtype=float) * 1e3
     env = np.asarray(trace["envelope"], dtype=float) * 1e3
-    fig = Figure(figsize=(10.0, 7.0), dpi=100, layout="constrained")
+    fig = Figure(figsize=(10.0, 7.0), dpi=100)  # fixed margins: constrained layout costs ~0.3 s
     FigureCanvasAgg(fig)
     ax_e, ax_z, ax_u = fig.subplots(3, 1, sharex=True, gridspec_kw={"height_ratios": [1.2, 1.0, 1.0]})
+    fig.subplots_adjust(left=0.1, right=0.99, top=0.95, bottom=0.07, hspace=0.08)
     fig.suptitle(title, fontsize=10)
 
     te, ee = decimate(t, e)
