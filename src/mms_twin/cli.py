@@ -396,7 +396,9 @@ def _add_frf_parser(msub) -> None:
     m.add_argument("--out", metavar="PNG", default="frf.png", help="Bode plot path (default frf.png); a .json beside it holds the data")
     m.add_argument("--seconds", type=float, default=4.0, help="simulated seconds of chirp (default 4)")
     m.add_argument("--f-min", type=float, default=1.0, help="chirp start frequency, Hz (default 1)")
-    m.add_argument("--f-max", type=float, default=200.0, help="chirp end frequency, Hz (default 200)")
+    m.add_argument("--f-max", type=float, default=None,
+                   help="chirp end frequency, Hz (default 900, past the mesh mode, or 0.9 of the "
+                   "physics step's Nyquist frequency if that is lower)")
     m.add_argument("--amplitude", type=float, default=0.5, help="chirp torque amplitude per motor, N·m motor side (default 0.5)")
     m.add_argument("--offset", type=float, default=0.0,
                    help="constant torque per motor, N·m motor side, added to the chirp (default 0: "
@@ -408,13 +410,19 @@ def _cmd_frf(args: argparse.Namespace, argv: Sequence[str]) -> int:
     for name in ("seconds", "f_min", "amplitude"):
         if not getattr(args, name) > 0:
             return _fail(f"--{name.replace('_', '-')}: must be > 0, got {getattr(args, name)}")
-    if not args.f_max > args.f_min:
+    if args.f_max is not None and not args.f_max > args.f_min:
         return _fail(f"--f-max: must be > --f-min = {args.f_min}, got {args.f_max}")
     from mms_twin.plant.geometry import GearTrainSpec
     from mms_twin.run.frf import frf_plot, measure_frf
 
     geometry = _load(args.scenario).plant.geometry if args.scenario else GearTrainSpec()
-    result = measure_frf(geometry, seconds=args.seconds, f_min=args.f_min, f_max=args.f_max,
+    nyquist = 0.5 / geometry.physics_timestep
+    f_max = args.f_max if args.f_max is not None else min(900.0, 0.9 * nyquist)
+    if not f_max < nyquist:
+        return _fail(f"--f-max: must be below the Nyquist frequency {nyquist:g} Hz of the physics step, got {f_max:g}")
+    if not f_max > args.f_min:
+        return _fail(f"--f-min: must be below --f-max = {f_max:g}, got {args.f_min:g}")
+    result = measure_frf(geometry, seconds=args.seconds, f_min=args.f_min, f_max=f_max,
                          amplitude=args.amplitude, offset=args.offset)
     path = frf_plot(result, args.out)
     print(result.summary())

@@ -10,8 +10,11 @@ estimated, both over the mean motor torque τ (N·m, motor side):
 
 Each is H(f) = V(f)/(j2πf·U(f)) from the FFTs of the velocity V (its linear trend removed: an
 offset accelerates the train) and the torque's AC part U (velocities do not drift like angles), averaged in log-spaced bins within [f0, f1]. The same chirp
-drives the lumped plant (docs/method.md §1, identified on the twin, dead zone included), and the
-lumped model's *linear* response with the meshes always in contact is drawn as a line:
+drives the lumped plant (docs/method.md §1, identified on the twin, dead zone included) and the
+same plant without backlash (α = 0; estimated alike, so the single-record estimate's ripple below
+~10 Hz, a start-up transient of the open-loop chirp, shows in all three and cancels in their
+comparison), and the lumped model's exact *linear* response with the meshes always in contact
+is drawn as a line:
 with J = 4·J_i, K = 4·k, C = 4·c, B_i = 4·b_i (load-referred, the four pinions in parallel) and
 u = 4·n·τ,
 
@@ -55,6 +58,8 @@ class FRFResult:
     linear_motor: _Array
     mesh_mode_linear_hz: float
     settings: dict[str, Any]
+    contact_load: _Array | None = None
+    contact_motor: _Array | None = None
 
     def peak_hz(self, which: str = "twin_motor") -> float:
         """Frequency (Hz) of the largest |H|·f² (the acceleration response's resonance)."""
@@ -63,13 +68,36 @@ class FRFResult:
         score = np.abs(h) * f**2
         return float(f[int(np.nanargmax(score))]) if np.any(np.isfinite(score)) else math.nan
 
+    def departure_hz(self, which: str = "twin_load", *, tolerance_db: float = 3.0, run: int = 3) -> float | None:
+        """Lowest bin centre (Hz) from which ``which`` leaves the lumped plant without backlash
+        (α = 0, the same chirp and estimate, so the estimate's own ripple cancels) by more than
+        ``tolerance_db`` for ``run`` consecutive bins; ``None`` if it never does."""
+        ref = getattr(self, f"contact_{which.split('_')[1]}")
+        if ref is None:
+            ref = np.interp(np.log(self.frequency), np.log(self.linear_frequency),
+                            np.abs(getattr(self, f"linear_{which.split('_')[1]}")))
+        off = np.abs(20 * np.log10(np.abs(getattr(self, which)) / np.abs(ref))) > tolerance_db
+        for k in range(len(off) - run + 1):
+            if off[k:k + run].all():
+                return float(self.frequency[k])
+        return None
+
     def summary(self) -> str:
         s = self.settings
+
+        def hz(v: float | None) -> str:
+            return "nowhere" if v is None else f"{v:.0f} Hz"
+
         return (
             f"chirp {s['f_min']:g}–{s['f_max']:g} Hz over {s['seconds']:g} s, {s['amplitude']:g} N·m per motor "
             f"(offset {s['offset']:g} N·m), sampled every {s['sample_period'] * 1e3:g} ms\n"
-            f"mesh mode: lumped linear model {self.mesh_mode_linear_hz:.0f} Hz; acceleration peak of the "
-            f"motor response: twin {self.peak_hz('twin_motor'):.0f} Hz, lumped plant {self.peak_hz('lumped_motor'):.0f} Hz"
+            f"mesh mode of the lumped model in permanent contact: {self.mesh_mode_linear_hz:.0f} Hz\n"
+            f"load response leaves the lumped plant without backlash by > 3 dB from: twin {hz(self.departure_hz('twin_load'))}, "
+            f"lumped plant {hz(self.departure_hz('lumped_load'))} "
+            + ("(the backlash: the pinions cross the gap at every torque reversal)"
+               if abs(s["offset"]) < s["amplitude"] else
+               "(one flank kept in contact: what differs is the tooth contact itself, which the "
+               "lumped model does not have: mesh-frequency excitation, contact compliance)")
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -83,6 +111,8 @@ class FRFResult:
             "linear_frequency_hz": self.linear_frequency.tolist(),
             "linear_load": c(self.linear_load), "linear_motor": c(self.linear_motor),
             "mesh_mode_linear_hz": self.mesh_mode_linear_hz,
+            **({"contact_load": c(self.contact_load), "contact_motor": c(self.contact_motor)}
+               if self.contact_load is not None and self.contact_motor is not None else {}),
             "units": "rad/(N·m): load angle (load side) and mean motor angle (motor side) over mean motor torque (motor side)",
         }  # fmt: skip
 
@@ -137,7 +167,7 @@ def measure_frf(
     *,
     seconds: float = 4.0,
     f_min: float = 1.0,
-    f_max: float = 200.0,
+    f_max: float = 900.0,
     amplitude: float = 0.5,
     offset: float = 0.0,
     bins: int = 60,
@@ -182,13 +212,15 @@ def measure_frf(
 
     twin_load, twin_motor = (response(v) for v in _drive(twin, torque, n))
     lumped_load, lumped_motor = (response(v) for v in _drive(lumped, torque, n))
+    contact = LumpedPlant(dataclasses.replace(params, backlash_half_width=0.0), physics_timestep=dt, **common)
+    contact_load, contact_motor = (response(v) for v in _drive(contact, torque, n))
     lin_f = np.geomspace(f_min, f_max, 400)
     lin_load, lin_motor, mode = linear_response(params, lin_f)
     return FRFResult(
         frequency=centres, twin_load=twin_load, twin_motor=twin_motor,
         lumped_load=lumped_load, lumped_motor=lumped_motor,
         linear_frequency=lin_f, linear_load=lin_load, linear_motor=lin_motor,
-        mesh_mode_linear_hz=mode,
+        mesh_mode_linear_hz=mode, contact_load=contact_load, contact_motor=contact_motor,
         settings={"seconds": seconds, "f_min": f_min, "f_max": f_max, "amplitude": amplitude,
                   "offset": offset, "sample_period": dt, "backlash_half_width": params.backlash_half_width},
     )  # fmt: skip
@@ -216,8 +248,11 @@ def frf_plot(result: FRFResult, path: str | Path) -> Path:
         for label, f, h, style in (
             ("twin (MuJoCo, tooth contact)", result.frequency, getattr(result, f"twin_{what}"), dict(color="#1f77b4", marker=".", lw=1.4)),
             ("lumped plant (dead zone)", result.frequency, getattr(result, f"lumped_{what}"), dict(color="#ff7f0e", marker="x", ms=4, lw=1.0, ls="--")),
-            ("lumped model, meshes in contact (linear)", result.linear_frequency, getattr(result, f"linear_{what}"), dict(color="k", lw=0.9, ls=":")),
+            ("lumped plant without backlash (α = 0)", result.frequency, getattr(result, f"contact_{what}"), dict(color="#2ca02c", lw=0.9)),
+            ("lumped model, meshes in contact (linear, exact)", result.linear_frequency, getattr(result, f"linear_{what}"), dict(color="k", lw=0.9, ls=":")),
         ):  # fmt: skip
+            if h is None:
+                continue
             ax_m.semilogx(f, 20 * np.log10(np.abs(h)), label=label, **style)
             phase = np.degrees(np.angle(h))
             ax_p.semilogx(f, np.where(phase > 0, phase - 360, phase), **style)  # in (-360, 0]
