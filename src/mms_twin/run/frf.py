@@ -101,6 +101,8 @@ class FRFResult:
         )
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: magnitude and phase (deg) of every response, the settings and the units."""
+
         def c(h: _Array) -> dict[str, list[float]]:
             return {"magnitude": np.abs(h).tolist(), "phase_deg": np.degrees(np.angle(h)).tolist()}
 
