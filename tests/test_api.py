@@ -75,7 +75,7 @@ def test_simulate_and_the_cli_give_bit_identical_traces(tmp_path, kind, controll
     for name in on_disk.column_names:
         assert result.trace.column(name).to_numpy().tobytes() == on_disk.column(name).to_numpy().tobytes()
     summary = json.loads((out / "summary.json").read_text())
-    assert result.metrics == pytest.approx(summary["metrics"], rel=0, abs=0, nan_ok=True)
+    assert result.metrics == summary["metrics"]  # exact; a metric over no data is None in both
     assert result.summary["controller"] == summary["controller"] == controller
     assert result.termination == "completed" and result.envelope_ok is summary["envelope_ok"]
     assert result.summary["scenario"] == summary["scenario"]
@@ -86,12 +86,12 @@ def test_simulate_with_out_dir_writes_what_run_writes(tmp_path):
     scenario = mms_twin.load_scenario(_tiny(tmp_path), outputs__recording=True)
     out = tmp_path / "api"
     result = mms_twin.simulate(scenario, "pid", out_dir=out)
-    assert sorted(p.name for p in out.iterdir()) == ["recording.rrd", "summary.json", "trace.parquet"]
+    assert sorted(p.name for p in out.iterdir()) == ["quicklook.png", "recording.rrd", "summary.json", "trace.parquet"]
     assert pq.read_table(out / "trace.parquet").equals(result.trace)
     on_disk = json.loads((out / "summary.json").read_text())
     assert on_disk["metrics"] == json.loads(json.dumps(result.metrics))
     assert on_disk["files"] == {"summary": "summary.json", "trace": "trace.parquet",
-                                "recording": "recording.rrd"}
+                                "recording": "recording.rrd", "quicklook": "quicklook.png"}
     # and it re-runs from the summary through the CLI, bit for bit
     again = tmp_path / "again"
     assert main(["run", str(out / "summary.json"), "--out", str(again), "--quiet"]) == 0

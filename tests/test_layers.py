@@ -3,6 +3,7 @@ and its imports (module level and inside functions) are checked against its room
 
     interface  -> nothing of mms_twin
     data       -> nothing of mms_twin         (package data handles)
+    _jit       -> nothing of mms_twin         (numba compiled on first call)
     control    -> interface, control          (never MuJoCo, Rerun, gymnasium)
     plant      -> interface, data, plant      (never control: what both share is the interface)
     io         -> interface, data, control, plant, io
@@ -27,10 +28,11 @@ PACKAGE = pathlib.Path(mms_twin.__file__).parent
 ROOMS = {
     "interface": ("mms_twin.interface",),
     "data": ("mms_twin.data",),
-    "control": ("mms_twin.interface", "mms_twin.control"),
-    "plant": ("mms_twin.interface", "mms_twin.data", "mms_twin.plant"),
-    "io": ("mms_twin.interface", "mms_twin.data", "mms_twin.control", "mms_twin.plant", "mms_twin.io"),
-    "run": ("mms_twin.interface", "mms_twin.data", "mms_twin.control", "mms_twin.plant", "mms_twin.io",
+    "_jit": ("mms_twin._jit",),
+    "control": ("mms_twin.interface", "mms_twin._jit", "mms_twin.control"),
+    "plant": ("mms_twin.interface", "mms_twin._jit", "mms_twin.data", "mms_twin.plant"),
+    "io": ("mms_twin.interface", "mms_twin._jit", "mms_twin.data", "mms_twin.control", "mms_twin.plant", "mms_twin.io"),
+    "run": ("mms_twin.interface", "mms_twin._jit", "mms_twin.data", "mms_twin.control", "mms_twin.plant", "mms_twin.io",
             "mms_twin.run"),
 }
 FORBIDDEN_THIRD_PARTY = {

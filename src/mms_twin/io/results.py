@@ -117,7 +117,8 @@ def write_json(path: str | os.PathLike[str], data: Any) -> Path:
 
 
 def trace_table(trace: Mapping[str, npt.ArrayLike]) -> pa.Table:
-    """Trace columns as the Arrow table :func:`write_trace` writes (float64, order as given).
+    """Trace columns as the Arrow table :func:`write_trace` writes (float64, order as given, each
+    field's metadata holding its ``unit``, :func:`mms_twin.io.trace.column_unit`).
 
     Parameters
     ----------
@@ -129,11 +130,15 @@ def trace_table(trace: Mapping[str, npt.ArrayLike]) -> pa.Table:
     if len(lengths) > 1 or any(len(s) != 1 for s in lengths):
         shapes = {name: a.shape for name, a in arrays.items()}
         raise ValueError(f"trace columns must be 1-D and of equal length, got shapes {shapes}")
-    return pa.table({name: pa.array(a, type=pa.float64()) for name, a in arrays.items()})
+    from mms_twin.io.trace import column_unit
+
+    schema = pa.schema([pa.field(name, pa.float64(), metadata={"unit": column_unit(name)}) for name in arrays])
+    return pa.table({name: pa.array(a, type=pa.float64()) for name, a in arrays.items()}, schema=schema)
 
 
 def write_trace(path: str | os.PathLike[str], trace: Mapping[str, npt.ArrayLike]) -> Path:
-    """Write trace columns as Parquet, float64, column order as given, atomically.
+    """Write trace columns as Parquet, float64, column order as given, atomically; each field's
+    metadata holds its ``unit`` (:func:`mms_twin.io.trace.column_unit`).
 
     Parameters
     ----------

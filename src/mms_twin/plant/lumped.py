@@ -42,7 +42,7 @@ import math
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
+from mms_twin._jit import njit
 
 from mms_twin.interface import N_MOTORS, Measurement
 from mms_twin.plant.base import LumpedParams, PlantDivergedError, PlantState

@@ -28,7 +28,7 @@ from mms_twin.control.base import Controller, DesignModel
 from mms_twin.io.results import trace_table
 from mms_twin.run.overrides import OverrideError, apply_overrides
 from mms_twin.run.runner import Execution, execute, run_scenario
-from mms_twin.run.scenario import Scenario, ScenarioError, parse_scenario, read_scenario_data
+from mms_twin.run.scenario import Scenario, ScenarioError, parse_scenario, scenario_data
 
 __all__ = ["CheckFailed", "Result", "load_scenario", "simulate"]
 
@@ -64,7 +64,7 @@ def load_scenario(path_or_dict: str | os.PathLike[str] | Mapping[str, Any] | Sce
         data.setdefault("name", "scenario")
         source = "<dict>"
     elif isinstance(path_or_dict, (str, os.PathLike)):
-        data, source = read_scenario_data(path_or_dict), os.fspath(path_or_dict)
+        data, source = scenario_data(path_or_dict), os.fspath(path_or_dict)
     else:
         raise TypeError(
             f"load_scenario takes a path, a mapping or a Scenario, got {type(path_or_dict).__name__}"

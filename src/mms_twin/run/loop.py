@@ -143,6 +143,10 @@ def run_loop(
             row[at.motor_bias] = out.bias_torque
             row[at.z] = state.backlash
             row[at.mesh_torque] = state.mesh_torque
+            row[at.meas_load_angle] = sensed.load_angle  # what the controller saw
+            row[at.meas_load_velocity] = sensed.load_velocity
+            row[at.meas_motor_angle] = sensed.motor_angles
+            row[at.meas_motor_velocity] = sensed.motor_velocities
             sig = out.signals
             row[at.signals] = [sig[name] for name in signal_names]
             trace.append(row)

@@ -3,7 +3,8 @@
 :func:`execute` is the one closed-loop run behind both ``mms-twin run`` (:func:`run_scenario`,
 which adds the files and the exit code) and the Python API's :func:`mms_twin.simulate`.
 :func:`run_scenario` is what ``mms-twin run`` calls. It writes ``summary.json``,
-``trace.parquet`` and ``recording.rrd`` into the output directory (docs/contracts.md), keeps
+``trace.parquet``, ``recording.rrd`` and ``quicklook.png`` into the output directory
+(docs/contracts.md; ``[outputs]`` switches each but the summary off), keeps
 what was recorded when the plant diverges, and returns a :class:`RunOutcome` whose ``exit_code``
 follows the CLI contract (0 ok, 1 envelope violated under ``check``, 3 diverged; 130 when
 stopped by Ctrl-C, with the rows recorded until then written as for a divergence).
@@ -23,8 +24,8 @@ from typing import Any
 import numpy as np
 
 from mms_twin.control.base import Controller, DesignModel
-from mms_twin.io.metrics import compute_metrics
-from mms_twin.io.results import versions, write_json, write_results
+from mms_twin.io.metrics import SETTLE_BAND_FRACTION, compute_metrics, step_responses
+from mms_twin.io.results import SUMMARY_FILE, TRACE_FILE, versions, write_json, write_trace
 from mms_twin.run.build import build_controller, design_model, make_plant, seeds
 from mms_twin.run.faults import FaultSchedule
 from mms_twin.run.loop import LoopResult, Signals, Termination, run_loop
@@ -86,6 +87,25 @@ def _bound_checks(scenario: Scenario, metrics: dict[str, float]) -> dict[str, di
         for key, bound in bounds.items()
         if bound is not None
     }
+
+
+def _recording_properties(scenario: Scenario, label: str, metrics: dict[str, Any],
+                          termination: str) -> dict[str, dict[str, Any]]:
+    """What the Rerun recording says about itself: scenario, controller, headline and all metrics."""
+    import json
+
+    resolved = scenario.resolved()
+    params = resolved["controllers"].get(scenario.controller, {})
+    return {
+        "scenario": {
+            "name": scenario.name, "description": scenario.description, "plant": scenario.plant.kind,
+            "seed": scenario.seed, "duration_s": scenario.duration,
+            "reference": scenario.reference.kind, "termination": termination,
+            "resolved_json": json.dumps(resolved, sort_keys=True),
+        },
+        "controller": {"name": label, "params_json": json.dumps(params, sort_keys=True)},
+        "metrics": {k: (float(v) if v is not None else None) for k, v in metrics.items()},
+    }  # fmt: skip
 
 
 ControllerBuilder = Callable[[DesignModel, np.random.Generator], Controller]
@@ -204,9 +224,7 @@ def execute(
         plant, controller, signals, rng=plant_rng, faults=FaultSchedule(scenario.faults),
         on_chunk=on_chunk, chunk_ticks=chunk_ticks,
     )
-    if sink is not None:
-        sink.close()
-    wall_time = time.perf_counter() - wall_start
+    loop_time = time.perf_counter() - wall_start
     progress.close()
 
     trace = result.trace.as_dict()
@@ -216,22 +234,30 @@ def execute(
         steady_start=scenario.check.steady_start,
         control_period=scenario.control_period,
     )
+    close_start = time.perf_counter()
+    if sink is not None:
+        sink.set_properties(_recording_properties(scenario, label, metrics, result.termination.value),
+                            name=f"{scenario.name} · {label} · seed {scenario.seed}")
+        sink.close()
+    wall_time = loop_time + (time.perf_counter() - close_start)  # the loop and the recording
     completed = result.termination is Termination.COMPLETED
     envelope_ok = completed and metrics["envelope_violation_fraction"] == 0.0
     bound_checks = _bound_checks(scenario, metrics)
     checks_ok = envelope_ok and all(c["ok"] for c in bound_checks.values())
     sim_time = result.ticks * scenario.control_period
+    quicklook = scenario.outputs.quicklook and write_trace and result.ticks > 1
     if out_dir is not None:
         files = {
-            "summary": "summary.json",
-            "trace": "trace.parquet" if write_trace else None,
+            "summary": SUMMARY_FILE,
+            "trace": TRACE_FILE if write_trace else None,
             "recording": "recording.rrd" if record else None,
+            "quicklook": "quicklook.png" if quicklook else None,
         }
         # how to regenerate this run: the given command line, else re-run the resolved scenario
         command = command or (f"mms-twin run {shlex.quote(str(out_dir / 'summary.json'))} "
                               f"--out {shlex.quote(str(out_dir))}")
     else:
-        files = {"summary": None, "trace": None, "recording": None}
+        files = {"summary": None, "trace": None, "recording": None, "quicklook": None}
     summary: dict[str, Any] = {
         "scenario_name": scenario.name,
         "controller": label,
@@ -243,6 +269,8 @@ def execute(
         "checks_ok": checks_ok,
         "bound_checks": bound_checks,
         "metrics": metrics,
+        # per move of a positioning reference (io/metrics.py step_responses); [] for a sine
+        "steps": step_responses(trace, settle_band=SETTLE_BAND_FRACTION * design.backlash_half_width),
         "sim_time_s": sim_time,
         "wall_time_s": wall_time,
         "real_time_factor": sim_time / wall_time if wall_time > 0 else None,
@@ -284,9 +312,17 @@ def run_scenario(
     )
     summary, trace = run.summary, run.trace
     if summary["files"]["trace"]:
-        write_results(out_dir, summary=summary, trace=trace)
-    else:
-        write_json(out_dir / "summary.json", summary)
+        write_trace(out_dir / TRACE_FILE, trace)
+    if summary["files"]["quicklook"]:
+        from mms_twin.io.quicklook import write_quicklook
+
+        write_quicklook(
+            out_dir / "quicklook.png", trace, backlash_half_width=summary["design"]["backlash_half_width"],
+            steady_start=scenario.check.steady_start,
+            title=f"{scenario.name}: {summary['controller']} on {scenario.plant.kind}, seed {scenario.seed} "
+            f"({summary['termination']})",
+        )
+    write_json(out_dir / SUMMARY_FILE, summary)  # last: a summary next to a trace means it is whole
 
     if run.termination is Termination.DIVERGED:
         code = EXIT_DIVERGED
@@ -300,6 +336,7 @@ def run_scenario(
 
 
 def default_out_dir(scenario: Scenario) -> Path:
-    """``runs/<scenario>-<controller>`` under the current directory (or $MMS_TWIN_RUNS)."""
+    """``runs/<scenario>-<controller>-seed<seed>`` under the current directory (or $MMS_TWIN_RUNS),
+    so runs of different seeds do not overwrite each other."""
     root = Path(os.environ.get("MMS_TWIN_RUNS", "runs"))
-    return root / f"{scenario.name}-{scenario.controller}"
+    return root / f"{scenario.name}-{scenario.controller}-seed{scenario.seed}"

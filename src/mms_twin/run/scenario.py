@@ -121,6 +121,7 @@ class OutputsConfig(BaseModel):
     model_config = _MODEL
     trace: bool = Field(True, description="write trace.parquet (one row per control tick)")
     recording: bool = Field(True, description="write recording.rrd for the Rerun viewer")
+    quicklook: bool = Field(True, description="write quicklook.png (error, z_i/alpha, motor torques; needs trace)")
     display_rate: float = Field(30.0, gt=0, description="3D view frame rate, Hz")
 
 
@@ -278,14 +279,14 @@ def parse_scenario(data: Mapping[str, Any], *, source: str = "<scenario>") -> Sc
         raise ScenarioError(source, field, msg) from None
 
 
-def read_scenario_data(path: str | Path) -> dict[str, Any]:
-    """The raw mapping of a scenario TOML file (``name`` defaulted to the file's stem) or of the
-    resolved scenario in a ``summary.json``, before validation.
+def scenario_data(path: str | Path) -> dict[str, Any]:
+    """The raw (unvalidated) scenario mapping in ``path``: a scenario TOML, a ``summary.json``
+    (its ``"scenario"``) or the JSON ``mms-twin validate --resolved`` prints.
 
     Raises
     ------
     ScenarioError
-        Missing file, invalid TOML/JSON, or a JSON file without ``scenario``.
+        Missing file, invalid TOML/JSON, or a JSON file that is neither form.
     """
     path = Path(path)
     source = str(path)
@@ -297,9 +298,13 @@ def read_scenario_data(path: str | Path) -> dict[str, Any]:
             data = json.loads(text)
         except json.JSONDecodeError as err:
             raise ScenarioError(source, "", f"not valid JSON ({err})") from None
-        if not isinstance(data, dict) or "scenario" not in data:
+        if not isinstance(data, dict):
+            raise ScenarioError(source, "", "expected a JSON object (a summary.json or a resolved scenario)")
+        if "scenario" in data:  # a summary.json
+            return dict(data["scenario"])
+        if "metrics" in data:
             raise ScenarioError(source, "scenario", "a summary.json must hold the resolved scenario")
-        return dict(data["scenario"])
+        return data  # `mms-twin validate --resolved` output: the scenario itself
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
@@ -308,6 +313,32 @@ def read_scenario_data(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read a scenario TOML file (or a ``summary.json`` holding a resolved scenario)."""
-    return parse_scenario(read_scenario_data(path), source=str(path))
+def load_scenario(path: str | Path, *, overrides: Mapping[str, Any] | None = None) -> Scenario:
+    """Read a scenario TOML file (or a ``summary.json`` holding a resolved scenario, or the
+    output of ``mms-twin validate --resolved``).
+
+    Parameters
+    ----------
+    overrides : mapping of dotted key -> value, optional
+        Applied to the raw data before validation (:func:`mms_twin.run.overrides.apply_overrides`),
+        so an overridden value is checked like the same value in the file. An error in an
+        overridden key names ``--set`` as its source.
+    """
+    from mms_twin.run.overrides import OverrideError, apply_overrides
+
+    source = str(path)
+    data = scenario_data(path)
+    if not overrides:
+        return parse_scenario(data, source=source)
+    try:
+        data = apply_overrides(data, overrides)
+    except OverrideError as err:
+        raise ScenarioError("--set", err.key, err.expected) from None
+    try:
+        return parse_scenario(data, source=source)
+    except ScenarioError as err:
+        touched = [k for k in overrides if err.field == k or err.field.startswith(f"{k}.")
+                   or k.startswith(f"{err.field}.")]
+        if touched:
+            raise ScenarioError(f"{source} with --set {touched[0]}", err.field, err.expected) from None
+        raise
