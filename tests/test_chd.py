@@ -113,3 +113,79 @@ def test_invalid_parameters_are_rejected(field, value, message):
     with pytest.raises(ValueError) as err:
         CHDParams(**{field: value})
     assert str(err.value) == message
+
+
+def _chd_rhs(x1, x2, v, p):
+    d = x1 - v
+    acc = (-p.a1 * d - p.a2 * abs(d) ** p.p * math.copysign(1.0, d) - p.b1 * p.epsilon * x2
+           - p.b2 * abs(p.epsilon * x2) ** p.q * math.copysign(1.0, x2))
+    return x2, acc / p.epsilon**2
+
+
+def _ode(x1, x2, v, duration, p, h):
+    """Reference solution of the CHD ODE (docs/method.md §2), classical RK4 with a fine step."""
+    for _ in range(int(round(duration / h))):
+        k1 = _chd_rhs(x1, x2, v, p)
+        k2 = _chd_rhs(x1 + 0.5 * h * k1[0], x2 + 0.5 * h * k1[1], v, p)
+        k3 = _chd_rhs(x1 + 0.5 * h * k2[0], x2 + 0.5 * h * k2[1], v, p)
+        k4 = _chd_rhs(x1 + h * k3[0], x2 + h * k3[1], v, p)
+        x1 += h / 6.0 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        x2 += h / 6.0 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+    return x1, x2
+
+
+def _kernel(x1, x2, v_prev, v, p, n_sub):
+    return chd_advance(x1, x2, v_prev, v, T, n_sub, p.epsilon, p.a1, p.a2, p.b1, p.b2, p.p, p.q)
+
+
+def test_moving_state_at_zero_error_is_not_pinned_by_the_secant_gain():
+    # On the input (d = 0) with a velocity (x2 = 1): the power term's secant gain at the start
+    # of a sub-step is infinite, and a gain frozen there stops x2 dead. The ODE instead lets
+    # x1 move off and brakes it through the growing error; the scheme must follow it, and
+    # converge to it as the sub-steps shrink.
+    p = CHDParams()
+    _, x2_ode = _ode(0.0, 1.0, 0.0, T, p, h=1e-7)
+    assert x2_ode < -0.1  # the ODE overshoots through zero velocity within the tick
+    errors = []
+    for n_sub in (p.n_substeps, 16, 64):
+        _, x2 = _kernel(0.0, 1.0, 0.0, 0.0, p, n_sub)
+        errors.append(abs(x2 - x2_ode))
+    assert errors[0] < 0.6 * abs(x2_ode)  # default sub-steps: the right sign and magnitude
+    assert errors[0] > errors[1] > errors[2]  # consistent: converges with the step
+    assert errors[2] < 0.05 * abs(x2_ode)
+
+
+def test_small_step_overshoot_is_the_odes():
+    # A 1 mrad step: the small, fast transient where a frozen secant gain over-damps.
+    p = CHDParams()
+    x1 = x2 = 0.0
+    peak_ode = 0.0
+    for _ in range(40):
+        x1, x2 = _ode(x1, x2, 1e-3, T, p, h=1e-6)
+        peak_ode = max(peak_ode, x1)
+    chd = ContinuousHybridDifferentiator(p, period=T)
+    chd.update_channel(0, 0.0)
+    chd._v_prev[0] = 1e-3  # the step is held from t = 0, like the ODE's input
+    peak = max(chd.update_channel(0, 1e-3)[0] for _ in range(40))
+    overshoot_ode = peak_ode / 1e-3 - 1.0
+    overshoot = peak / 1e-3 - 1.0
+    assert overshoot_ode > 0.005
+    assert abs(overshoot - overshoot_ode) < 0.25 * overshoot_ode
+
+
+def test_converges_in_finite_time():
+    # Finite-time convergence (the power terms, docs/method.md §2): after a 1 mrad step the
+    # error reaches the float resolution of the input within a few ε and stays there; the
+    # linear part alone (power gains ~0) is exponential, still far from it at that time.
+    def residual(params, ticks):
+        chd = ContinuousHybridDifferentiator(params, period=T)
+        chd.update_channel(0, 0.0)
+        out = np.array([chd.update_channel(0, 1e-3) for _ in range(ticks)])
+        return np.maximum(np.abs(out[:, 0] - 1e-3), params.epsilon * np.abs(out[:, 1]))
+
+    ticks = 5 * round(CHDParams().epsilon / T)  # 5 ε
+    hybrid = residual(CHDParams(), 4 * ticks)
+    linear = residual(CHDParams(a2=1e-9, b2=1e-9), 4 * ticks)
+    assert np.all(hybrid[ticks:] <= 1e-18)  # float resolution at 1e-3 is 2e-19
+    assert linear[ticks] > 1e-6
+    assert np.all(linear[ticks:] > 1e-18)  # exponential: not there after 20 ε either

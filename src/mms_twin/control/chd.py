@@ -17,14 +17,19 @@ Discretisation (ours: why)
 --------------------------
 The system is stiff (rate ~√a1/ε, and the power terms have unbounded slope at zero error, so
 explicit Euler chatters near convergence). Each control period is split into ``n_substeps``
-linearly implicit (semi-implicit) Euler steps of length h: the power terms are written as
-secant gains, a2·|d|^p·sign(d) = g1·d with g1 = a2·|d|^(p−1) and b2·|ε·x2|^q·sign(x2) =
-g2·ε·x2 with g2 = b2·|ε·x2|^(q−1), frozen at the start of the sub-step, and the resulting
-linear system is stepped with backward Euler::
+backward-Euler steps of length h. The power terms are written as secant gains,
+a2·|d|^p·sign(d) = g1·d with g1 = a2·|d|^(p−1) and b2·|ε·x2|^q·sign(x2) = g2·ε·x2 with
+g2 = b2·|ε·x2|^(q−1), and the resulting linear system is stepped implicitly::
 
     A = (a1 + g1)/ε²,  B = (b1 + g2)/ε,   d = x1 − v
     x2⁺ = (x2 − h·A·d) / (1 + h·B + h²·A)
     x1⁺ = x1 + h·x2⁺
+
+The gains are evaluated at the *end* of the sub-step, g1 at |d + h·x2⁺| and g2 at |ε·x2⁺|:
+first at the explicit predictor x2⁺ = x2, then twice more at the latest x2⁺ (a fixed-point
+iteration of the backward-Euler equation). Gains frozen at the start of the sub-step would be
+infinite whenever d = 0 and pin a moving state (d = 0, x2 ≠ 0) to x2⁺ ≈ 0, over-damping every
+small fast transient (docs/method.md §2).
 
 For A, B ≥ 0 this is unconditionally stable and chatter-free (implicit discretisation removes
 the numerical chattering of homogeneous differentiators: Acary & Brogliato 2010, Polyakov et al.
@@ -47,6 +52,7 @@ from pydantic import ConfigDict
 from mms_twin.control.filter_bank import FilterBank
 
 _GAIN_CAP = 1.0e12  # cap on the secant gains at zero error, keeps the update finite
+_SECANT_PASSES = 3  # secant gains re-evaluated at the latest end-of-step estimate (module notes)
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -144,17 +150,20 @@ def chd_advance(
     for j in range(n_sub):
         vj = v_prev + (v - v_prev) * (j + 1) / n_sub
         d = x1 - vj
-        ad = abs(d)
-        aw = abs(eps * x2)
-        g1 = a2 * ad ** (p - 1.0) if ad > 0.0 else _GAIN_CAP
-        g2 = b2 * aw ** (q - 1.0) if aw > 0.0 else _GAIN_CAP
-        if g1 > _GAIN_CAP:
-            g1 = _GAIN_CAP
-        if g2 > _GAIN_CAP:
-            g2 = _GAIN_CAP
-        big_a = (a1 + g1) * inv_eps2
-        big_b = (b1 + g2) / eps
-        x2 = (x2 - h * big_a * d) / (1.0 + h * big_b + h * h * big_a)
+        y = x2  # end-of-step velocity: explicit predictor, then the implicit solution
+        for _ in range(_SECANT_PASSES):
+            ad = abs(d + h * y)  # |x1⁺ − v| at the predicted end of the sub-step
+            aw = abs(eps * y)
+            g1 = a2 * ad ** (p - 1.0) if ad > 0.0 else _GAIN_CAP
+            g2 = b2 * aw ** (q - 1.0) if aw > 0.0 else _GAIN_CAP
+            if g1 > _GAIN_CAP:
+                g1 = _GAIN_CAP
+            if g2 > _GAIN_CAP:
+                g2 = _GAIN_CAP
+            big_a = (a1 + g1) * inv_eps2
+            big_b = (b1 + g2) / eps
+            y = (x2 - h * big_a * d) / (1.0 + h * big_b + h * h * big_a)
+        x2 = y
         x1 = x1 + h * x2
     return x1, x2
 
