@@ -48,7 +48,7 @@ def _make(name, params=None, spec=STIFF, seed=0):
 
 
 @pytest.fixture(scope="module")
-def soft_runs():
+def stiff_runs():
     return {name: run_closed_loop(_make(name), ReducedPlant(STIFF), 6.0) for name in VARIANTS}
 
 
@@ -67,8 +67,8 @@ def test_variants_are_one_class_configured_by_filter_and_bias():
 
 
 @pytest.mark.parametrize("name", list(VARIANTS))
-def test_each_variant_tracks_the_sine_with_bounded_signals(soft_runs, name):
-    run = soft_runs[name]
+def test_each_variant_tracks_the_sine_with_bounded_signals(stiff_runs, name):
+    run = stiff_runs[name]
     late = run.window(1.0)
     assert np.sqrt(np.mean(run.error[late] ** 2)) < 1e-3
     assert np.max(np.abs(run.motor_torque)) <= STIFF.torque_limit
@@ -76,28 +76,28 @@ def test_each_variant_tracks_the_sine_with_bounded_signals(soft_runs, name):
         assert np.all(np.isfinite(run.signals[key])), key
 
 
-def test_proposed_stays_inside_the_default_envelope(soft_runs):
-    run = soft_runs["proposed"]
+def test_proposed_stays_inside_the_default_envelope(stiff_runs):
+    run = stiff_runs["proposed"]
     envelope = np.array([rho(t, 0.05, 2e-3, 2.0) for t in run.time])
     assert np.all(np.abs(run.error) < envelope)
 
 
-def test_switching_bias_spends_far_less_energy_than_constant_bias(soft_runs):
-    late = soft_runs["proposed"].window(1.0)
+def test_switching_bias_spends_far_less_energy_than_constant_bias(stiff_runs):
+    late = stiff_runs["proposed"].window(1.0)
     energy = {
-        name: np.sum(np.abs(soft_runs[name].bias_torque[late])) * T
+        name: np.sum(np.abs(stiff_runs[name].bias_torque[late])) * T
         for name in ("proposed", "dsc-chd-cbias")
     }
     assert 0 < energy["proposed"] < 0.5 * energy["dsc-chd-cbias"]
     # and the adaptive bias really switches: off for most of the run, on around reversals
-    beta = soft_runs["proposed"].signals["bias_activation"][late]
+    beta = stiff_runs["proposed"].signals["bias_activation"][late]
     assert 0.05 < np.mean(beta > 0) < 0.6
-    assert np.all(np.abs(soft_runs["proposed"].bias_torque.sum(axis=1)) < 1e-12)
+    assert np.all(np.abs(stiff_runs["proposed"].bias_torque.sum(axis=1)) < 1e-12)
 
 
-def test_no_bias_variants_command_zero_bias(soft_runs):
+def test_no_bias_variants_command_zero_bias(stiff_runs):
     for name in ("dsc-fof", "dsc-chd"):
-        assert np.all(soft_runs[name].bias_torque == 0.0)
+        assert np.all(stiff_runs[name].bias_torque == 0.0)
 
 
 def test_wesn_cancels_friction():
@@ -195,3 +195,43 @@ def test_invalid_gain_is_rejected():
     with pytest.raises(ValueError) as err:
         DSCCHDParams(k1=0.0)
     assert str(err.value) == "dsc.k1 must be > 0, got 0.0"
+
+
+def test_measured_load_angle_does_not_go_through_the_alpha2_filter(stiff_runs):
+    # α2 = x1 + r: only the offset r is filtered, so ᾱ2 − α2 = r̄ − r carries no lag of the
+    # measured load angle, and e3 = mean z − r̄ follows the motors' place in the gap.
+    alpha = STIFF.backlash_half_width
+    for name in ("dsc-chd", "proposed"):
+        run = stiff_runs[name]
+        late = run.window(1.0)
+        lag = run.signals["alpha2_filtered"][late] - run.signals["alpha2"][late]
+        assert np.sqrt(np.mean(lag**2)) < 0.1 * alpha, name  # the filtered x1: ~0.5 alpha
+    e3 = stiff_runs["proposed"].signals["e3"][late]
+    assert np.sqrt(np.mean(e3**2)) < 0.35 * alpha  # the filtered x1: ~0.55 alpha
+
+
+def test_under_saturation_the_applied_bias_stays_zero_sum_and_is_the_logged_one():
+    # A torque limit below the constant bias (0.3 N·m load side = 0.06 motor side): the common
+    # command is clipped first and the bias scaled into what is left, so the four applied bias
+    # parts still sum to zero, and bias_torque is what was applied on top of the common part.
+    spec = dataclasses.replace(STIFF, torque_limit=0.05)
+    run = run_closed_loop(_make("dsc-chd-cbias", spec=spec), ReducedPlant(spec), 0.3)
+    common = run.motor_torque - run.bias_torque
+    np.testing.assert_allclose(common, common[:, :1] * np.ones((1, 4)), rtol=0, atol=1e-15)
+    assert np.max(np.abs(run.motor_torque)) <= 0.05 + 1e-15
+    assert np.all(np.abs(run.bias_torque.sum(axis=1)) < 1e-15)
+    reduced = np.abs(run.bias_torque[:, 0]) < 0.3 / spec.gear_ratio - 1e-9
+    assert reduced.mean() > 0.5 and run.signals["saturated"][reduced].min() == 1.0
+
+
+def test_surface_errors_stay_bounded(stiff_runs):
+    # DSC (docs/method.md §4): after the start the surface errors e1..e4 of every variant stay
+    # within a small multiple of their steady RMS: nothing drifts or grows over the run.
+    for name, run in stiff_runs.items():
+        for key in ("e1", "e2", "e3", "e4"):
+            sig = run.signals[key]
+            first, second = sig[(run.time >= 1.0) & (run.time < 3.5)], sig[run.time >= 3.5]
+            rms = np.sqrt(np.mean(first**2))
+            assert np.all(np.isfinite(sig)), (name, key)
+            assert np.max(np.abs(second)) < 10.0 * rms, (name, key)
+            assert np.sqrt(np.mean(second**2)) < 2.0 * rms, (name, key)

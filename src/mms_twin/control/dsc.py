@@ -14,13 +14,15 @@ z_i = θ_i − θ_m. Reference y_d, ẏ_d. Filters F(·) return (value, derivati
    T* = J_m·(dᾱ1 − k2·e2 − e1) + F̂_m
    T*_f = low-pass(T*, τ_s)     (flank choice and bias switching; ours, docs/method.md)
    ω, β = bias(t, z, T*_f)                                                         [§5]
-   α2 = x1 + T*/(4k) + α·tanh(T*_f/T_s)·(1 − β)                                    [§4.2]
-3. (ᾱ2, dᾱ2) = F2(α2);  e3 = x3 − ᾱ2;  α3 = dᾱ2 − k3·e3 − e2                      [§4.3]
+   α2 = x1 + r,  r = T*/(4k) + α·tanh(T*_f/T_s)·(1 − β)                            [§4.2]
+3. (r̄, dr̄) = F2(r);  ᾱ2 = x1 + r̄,  dᾱ2 = x2 + dr̄  (only the offset is filtered)     [§4.3]
+   e3 = x3 − ᾱ2;  α3 = dᾱ2 − k3·e3 − e2
    (−e2 is the backstepping cross term: it cancels the 4k·e2·e3 coupling in
    V = ½J_m·e1² + ½J_m·e2² + 2k·e3² + 2k·e4²; ours, the "usual cross term" of docs/method.md §4)
 4. (ᾱ3, dᾱ3) = F3(α3);  e4 = x4 − ᾱ3;  F̂_i = WESN_i(Z_i; e4)                      [§4.4]
    v = J·(dᾱ3 − k4·e4 − e3) + T̂ + F̂_i
-5. u_i = v + ω_i − k_s·(dθ_i/dt − x4);  τ_i = clip(u_i/n, ±τ_max)                  [§4.5]
+5. τ_c = clip(v/n, ±τ_max);  τ_i = τ_c + λ·(ω_i − k_s·(dθ_i/dt − x4))/n,  λ ∈ [0, 1] the
+   largest factor keeping every |τ_i| <= τ_max (the zero-sum parts stay zero-sum)        [§4.5]
 
 WESN inputs (ours): Z_m = clip((x2, ᾱ1)/v_s, −1, 1), Z_i = clip((x4, ᾱ3)/v_s, −1, 1), the
 measured and the desired velocity of the axis the network serves (friction is a function of
@@ -313,8 +315,8 @@ class DynamicSurfaceController:
         Returns
         -------
         ControlOutput
-            Motor torques (motor side, bias included, clipped to the limit), the bias part, and
-            the signals of :data:`SIGNAL_NAMES`.
+            Motor torques (motor side, bias included, within the limit), the bias part as
+            applied (motor side, Σ = 0 also under saturation), and the signals of :data:`SIGNAL_NAMES`.
         """
         p = self.params
         d = self.design
@@ -364,9 +366,13 @@ class DynamicSurfaceController:
             omega = None
             beta = 0.0
         flank = math.tanh(demand_lp / p.sign_smoothing)
-        a2 = x1 + demand / (4.0 * k) + alpha * flank * (1.0 - beta)
-        # Step 3 (§4.3).
-        a2f, a2r = filt(1, a2)
+        offset = demand / (4.0 * k) + alpha * flank * (1.0 - beta)
+        a2 = x1 + offset
+        # Step 3 (§4.3): only the offset r of α2 = x1 + r is filtered; x1 is measured and enters
+        # as is (filtering it would add the CHD's lag of the load angle to e3).
+        rf, rr = filt(1, offset)
+        a2f = x1 + rf
+        a2r = x2 + rr
         e3 = x3 - a2f
         a3 = a2r - p.k3 * e3 - e2
         # Step 4 (§4.4): filtered α3, motor WESN, mesh torque estimate, common command.
@@ -389,26 +395,37 @@ class DynamicSurfaceController:
         else:
             t_hat = 0.25 * demand
         v = ji * (a3r - p.k4 * e4 - e3) + t_hat + f_motor
-        # Step 5 (§4.5): u_i = v + ω_i − k_s·(θ̇_i − x4), τ_i = u_i/n clipped.
+        # Step 5 (§4.5): the common command is clipped first, then the per-motor parts
+        # (ω_i − k_s·(θ̇_i − x4), both zero-sum) are scaled by one factor λ in [0, 1] so that
+        # every motor stays within the limit: the applied parts still sum to zero.
         ks = p.sync_gain
         limit = d.torque_limit
         saturated = 0.0
-        tau = [0.0, 0.0, 0.0, 0.0]
-        for i in range(4):
-            u = v
+        common = v * inv_n
+        if common > limit:
+            common, saturated = limit, 1.0
+        elif common < -limit:
+            common, saturated = -limit, 1.0
+        tau = [common, common, common, common]
+        bias_motor = np.zeros(4)
+        if omega is not None or ks > 0.0:
+            parts = [0.0, 0.0, 0.0, 0.0]
+            scale = 1.0
+            for i in range(4):
+                part = 0.0 if omega is None else omega[i]
+                if ks > 0.0:
+                    part -= ks * (omega_motor[i] - x4)
+                part *= inv_n
+                parts[i] = part
+                room = limit - common if part > 0.0 else limit + common
+                if abs(part) * scale > room:
+                    scale = room / abs(part)
+            if scale < 1.0:
+                saturated = 1.0
+            for i in range(4):
+                tau[i] = common + scale * parts[i]
             if omega is not None:
-                u += omega[i]
-            if ks > 0.0:
-                u -= ks * (omega_motor[i] - x4)
-            t = u * inv_n
-            if t > limit:
-                t, saturated = limit, 1.0
-            elif t < -limit:
-                t, saturated = -limit, 1.0
-            tau[i] = t
-        bias_motor = (
-            np.zeros(4) if omega is None else np.array([w * inv_n for w in omega])
-        )
+                bias_motor = np.array([scale * w * inv_n for w in omega])
         values = (
             e1, e2, e3, e4,
             a1, a1f, a1r, a2, a2f, a2r, a3, a3f, a3r,
