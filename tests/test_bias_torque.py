@@ -21,7 +21,7 @@ ALPHA = 1.0e-3
 
 def _law(**kw):
     return AdaptiveBiasTorque(
-        AdaptiveBiasParams(**kw), backlash_half_width=ALPHA, mesh_stiffness=1e6, period=T
+        AdaptiveBiasParams(**kw), backlash_half_width=ALPHA, mesh_stiffness=1e6, motor_inertia=0.05, period=T
     )
 
 
@@ -80,20 +80,103 @@ def test_beta_ramps_and_funnel_restarts_at_switch_on():
     assert law.funnel_radius == law.rho0
 
 
-def test_preload_grows_while_a_motor_is_out_of_its_flank_and_stays_projected():
-    law = _law(adaptation_rate=5.0, leakage=0.1, max_preload=1.0)
+def _measured_law(**kw):
+    """A law whose flanks have been measured at ±ALPHA (no dead-band left)."""
+    law = _law(**kw)
+    law._flank_samples = [10**9] * 4
+    return law
+
+
+def test_preload_grows_while_a_motor_lifts_off_its_flank_and_stays_projected():
+    law = _measured_law(adaptation_rate=500.0, leakage=0.1, max_preload=1.0)
     start = law.preload
-    z = np.array([ALPHA, ALPHA, ALPHA, ALPHA])  # motors 3-4 on the wrong flank
+    lifted = 0.5 * law.rho_inf
+    z = np.array([ALPHA, ALPHA, -ALPHA + lifted, -ALPHA + lifted])  # 3-4 lifted, inside the funnel
     for k in range(2000):
         law.update(k * T, z, 0.0)
         assert 0.0 <= law.preload <= 1.0
+    assert law.outside_funnel == 0.0
     assert law.preload > start
     # seated on both flanks with nothing to correct: it leaks back toward zero
-    law2 = _law(adaptation_rate=5.0, leakage=1.0)
+    law2 = _measured_law(leakage=1.0)
     z_ok = np.array([ALPHA, ALPHA, -ALPHA, -ALPHA])
     for k in range(3000):
         law2.update(k * T, z_ok, 0.0)
     assert law2.preload < 0.5 * start
+
+
+def test_preload_is_frozen_while_the_bias_is_off():
+    # The σ-leakage (and the adaptation) run only while the bias acts: between reversals the
+    # preload keeps what it learnt.
+    law = _law(leakage=1.0, min_dwell=0.0)
+    law.preload = 0.7
+    z = np.array([ALPHA, ALPHA, ALPHA, ALPHA])
+    for k in range(1000):
+        law.update(k * T, z, 5.0)  # large demand: off all along
+    assert law.beta == 0.0 and law.preload == 0.7
+
+
+def test_lost_contact_inside_the_dwell_is_acted_on_when_the_dwell_ends():
+    # T_on = 0.1, T_off = 1, dwell 20 ms: on at 0, off at 20 ms, all motors seated from 30 ms;
+    # motor 2 loses contact at 35 ms (inside the dwell) or at 45 ms (after it).
+    seated = np.full(4, 1.2 * ALPHA)
+    lost = seated.copy()
+    lost[1] = 0.0
+    for t_loss, t_on_expected in ((0.035, 0.040), (0.045, 0.045)):
+        law = _law(torque_on=0.1, torque_off=1.0, min_dwell=0.02, ramp_time=0.0)
+        t_on = None
+        for k in range(80):
+            t = k * T
+            demand = 0.0 if t < 1e-9 else (2.0 if t < 0.0255 else 0.5)
+            z = np.zeros(4) if t < 0.03 else (lost if t >= t_loss - 1e-9 else seated)
+            law.update(t, z, demand)
+            if k == 0:
+                assert law.active
+            if 0.021 <= t < 0.03:
+                assert not law.active  # switched off at 20 ms
+            if t >= 0.03 and law.active and t_on is None:
+                t_on = t
+        assert t_on == pytest.approx(t_on_expected, abs=1e-9), t_loss
+
+
+def test_design_alpha_off_by_20_percent_reads_on_the_flank_and_the_flank_is_measured():
+    # The law is built with a design α 1.2x the true one. Seated motors still read e = 0
+    # (dead-band) before their flank is measured; a loaded phase (bias off, drive > T_off,
+    # motors at rest on the driving flank) measures each motor's own flank, after which e = 0
+    # exactly there, without the dead-band.
+    true = ALPHA
+    for scale in (0.8, 1.2):
+        law = AdaptiveBiasTorque(AdaptiveBiasParams(min_dwell=0.0), backlash_half_width=scale * true,
+                                 mesh_stiffness=1e6, motor_inertia=0.05, period=T)
+        seated = np.array([true, true, -true, -true])
+        law.update(0.0, seated, 0.0, np.zeros(4))
+        assert law.active and law.engagement_error == [0.0] * 4
+        law.reset()
+        for k in range(1200):  # loaded both ways: + drive then − drive, 12 τ_a each
+            side = 1.0 if k < 600 else -1.0
+            law.update(k * T, np.full(4, side * true), side * 2.0, np.zeros(4))
+        np.testing.assert_allclose(law.flank, true, atol=0.005 * true)
+        assert min(law._flank_samples) >= law._samples_needed
+        law.update(1.5, seated + 0.1 * law.rho_inf * np.array([0, 0, 1, 1]), 0.0, np.zeros(4))
+        np.testing.assert_allclose(law.engagement_error, [0, 0, -0.1 * law.rho_inf,
+                                                          -0.1 * law.rho_inf], atol=0.01 * law.rho_inf)
+
+
+def test_funnel_term_uses_rho_rate_and_the_transform_slope():
+    # At switch-on the desired engagement rate carries ρ̇·η: a motor on the far flank (η < 0)
+    # is asked to close in while the funnel shrinks, so it pushes more than T̂_b even at rest;
+    # and near the funnel's edge the barrier ξ'·ξ makes the push grow without bound.
+    law = _measured_law(velocity_gain=0.0, gain=0.3)
+    far = np.array([ALPHA, ALPHA, ALPHA, ALPHA])  # 3-4 on the far flank: e = -2 α
+    law.update(0.0, far, 0.0, np.zeros(4))
+    pushes_mid = abs(law.omega[2]) / law.beta
+    assert pushes_mid > law.preload
+    law2 = _measured_law(velocity_gain=0.0, gain=0.3)
+    law2.update(0.0, far, 0.0, np.zeros(4))
+    r = law2.funnel_radius
+    edge = np.array([ALPHA, ALPHA, -ALPHA + 0.999 * r, -ALPHA + 0.999 * r])
+    law2.update(T, edge, 0.0, np.zeros(4))
+    assert abs(law2.omega[2]) / law2.beta > 5 * pushes_mid
 
 
 def test_lost_contact_turns_the_bias_on_but_a_crossing_after_switch_off_does_not():
@@ -141,7 +224,7 @@ def test_wide_gap_ramp_crosses_the_free_play_at_the_crossing_speed():
     z = np.zeros(4)
     ticks = {}
     for alpha in (ALPHA, 4 * ALPHA):
-        law = AdaptiveBiasTorque(p, backlash_half_width=alpha, mesh_stiffness=1e6, period=T)
+        law = AdaptiveBiasTorque(p, backlash_half_width=alpha, mesh_stiffness=1e6, motor_inertia=0.05, period=T)
         _, beta = _switches_and_beta(law, np.zeros(200), z)
         ticks[alpha] = int(np.argmax(beta >= 1.0)) + 1  # ticks from switch-on to beta = 1
     assert ticks[ALPHA] * T == pytest.approx(p.ramp_time, abs=T)
@@ -149,26 +232,21 @@ def test_wide_gap_ramp_crosses_the_free_play_at_the_crossing_speed():
     assert crossing_speed == pytest.approx(p.crossing_speed, rel=0.05)
 
 
-def test_wide_gap_holds_the_bias_longer_and_switches_off_later():
+def test_wide_gap_holds_the_bias_for_g_times_the_dwell():
     p = AdaptiveBiasParams()
     z = np.zeros(4)
     nominal = _law()
-    wide = AdaptiveBiasTorque(p, backlash_half_width=4 * ALPHA, mesh_stiffness=1e6, period=T)
+    wide = AdaptiveBiasTorque(p, backlash_half_width=4 * ALPHA, mesh_stiffness=1e6,
+                              motor_inertia=0.05, period=T)
     g = wide.gap_factor
     assert g > 2
-    # on at t = 0, then a demand of 1.5 T_off: the nominal law lets go after its dwell, the
-    # wide one stays on (its T_off is sqrt(g) ~ 1.9 times higher)
+    assert (wide.torque_on, wide.torque_off) == (p.torque_on, p.torque_off)  # no threshold scaling
+    # on at t = 0, then a demand above T_off: each lets go when its dwell is over
     demand = np.r_[np.zeros(1), np.full(500, 1.5 * p.torque_off)]
     act_nom, _ = _switches_and_beta(nominal, demand, z)
     act_wide, _ = _switches_and_beta(wide, demand, z)
-    assert act_nom[0] and not act_nom[-1]
+    assert act_nom[0] and not act_nom[-1] and act_wide[0] and not act_wide[-1]
     assert np.argmin(act_nom) * T == pytest.approx(p.min_dwell, abs=T)
-    assert act_wide.all()
-    # a demand above sqrt(g) T_off does switch it off, but not within g times the dwell
-    wide.reset()
-    demand = np.r_[np.zeros(1), np.full(500, 2.5 * p.torque_off)]
-    act_wide, _ = _switches_and_beta(wide, demand, z)
-    assert not act_wide[-1]
     assert np.argmin(act_wide) * T == pytest.approx(g * p.min_dwell, abs=T)
 
 

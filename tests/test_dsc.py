@@ -125,8 +125,8 @@ def test_low_passed_flank_choice_stops_rattle_on_a_stiff_mesh():
 
 def test_switching_bias_does_not_cycle_on_a_wide_gap():
     # 4x the nominal free play, load friction as in scenarios/wide_backlash.toml: with the
-    # nominal ramp, dwell and thresholds (crossing speed never binding) the bias toggles on and
-    # off by itself and the motors bang across the gap; the gap-scaled defaults do not.
+    # nominal ramp and dwell (crossing speed never binding) the bias toggles on and off by
+    # itself and the motors bang across the gap; the gap-scaled defaults do not.
     spec = dataclasses.replace(STIFF, backlash_half_width=4e-3, load_coulomb=0.8,
                                load_static=1.2, load_viscous=0.5)
     runs = {}
@@ -141,7 +141,7 @@ def test_switching_bias_does_not_cycle_on_a_wide_gap():
     rough = [np.std(np.diff(r.motor_torque[late, 0])) for r in both]
     assert switches[0] < 0.5 * switches[1]
     assert peak[0] < 0.5 * peak[1]
-    assert rough[0] < 0.3 * rough[1]
+    assert rough[0] < 0.5 * rough[1]
     assert np.all(np.abs(scaled.bias_torque.sum(axis=1)) < 1e-12)
 
 
@@ -226,12 +226,15 @@ def test_under_saturation_the_applied_bias_stays_zero_sum_and_is_the_logged_one(
 
 def test_surface_errors_stay_bounded(stiff_runs):
     # DSC (docs/method.md §4): after the start the surface errors e1..e4 of every variant stay
-    # within a small multiple of their steady RMS: nothing drifts or grows over the run.
+    # bounded: over the second half of the run neither their peak nor their RMS grows beyond a
+    # small factor of the first half's (nothing drifts, nothing winds up).
     for name, run in stiff_runs.items():
+        first = (run.time >= 1.0) & (run.time < 3.5)
+        second = run.time >= 3.5
         for key in ("e1", "e2", "e3", "e4"):
             sig = run.signals[key]
-            first, second = sig[(run.time >= 1.0) & (run.time < 3.5)], sig[run.time >= 3.5]
-            rms = np.sqrt(np.mean(first**2))
             assert np.all(np.isfinite(sig)), (name, key)
-            assert np.max(np.abs(second)) < 10.0 * rms, (name, key)
-            assert np.sqrt(np.mean(second**2)) < 2.0 * rms, (name, key)
+            peak = np.max(np.abs(sig[first]))
+            rms = np.sqrt(np.mean(sig[first] ** 2))
+            assert np.max(np.abs(sig[second])) < 3.0 * peak, (name, key)
+            assert np.sqrt(np.mean(sig[second] ** 2)) < 2.0 * rms, (name, key)

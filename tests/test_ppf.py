@@ -15,6 +15,7 @@ from mms_twin.control.ppf import (
     transform,
     transform_derivative,
     transform_scalar,
+    transform_slope_scalar,
 )
 
 
@@ -57,11 +58,17 @@ def test_inverse_maps_every_real_into_the_funnel():
     assert np.all(np.diff(eta) >= 0)
 
 
-def test_scalar_transform_clips_just_inside():
-    inside = transform_scalar(0.3, 1.0, 1.0, 1e-3)
-    assert inside == pytest.approx(float(transform(0.3)))
-    assert math.isfinite(transform_scalar(5.0, 1.0, 1.0, 1e-3))
-    assert transform_scalar(5.0, 1.0, 1.0, 1e-3) == pytest.approx(float(transform(1 - 1e-3)))
+def test_scalar_transform_and_slope_are_the_array_ones_and_unbounded_at_the_funnel():
+    # The bias law uses the scalar forms: they must equal the vectorised definitions inside,
+    # and give ∓inf (not a clipped value) at and beyond the bounds.
+    lo, hi = 0.7, 1.3
+    eta = np.linspace(-lo + 1e-6, hi - 1e-6, 101)
+    xi = [transform_scalar(float(x), lo, hi) for x in eta]
+    slope = [transform_slope_scalar(float(x), lo, hi) for x in eta]
+    np.testing.assert_allclose(xi, transform(eta, lo, hi), rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(slope, transform_derivative(eta, lo, hi), rtol=1e-14)
+    assert transform_scalar(-lo, lo, hi) == -math.inf and transform_scalar(5.0, lo, hi) == math.inf
+    assert transform_slope_scalar(hi, lo, hi) == math.inf
 
 
 def test_invalid_funnel_is_rejected():

@@ -76,14 +76,16 @@ class BiasLaw(Protocol):
     beta: float
     preload: float
     funnel_radius: float
-    funnel_clipped: float
+    outside_funnel: float
     active: bool
 
     def reset(self) -> None: ...
 
     omega_list: list[float]
 
-    def update(self, time: float, z: list[float], demand: float) -> npt.NDArray[np.float64]: ...
+    def update(
+        self, time: float, z: list[float], demand: float, z_rate: list[float] | None = None
+    ) -> npt.NDArray[np.float64]: ...
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -226,7 +228,7 @@ SIGNAL_NAMES: tuple[str, ...] = (
     "bias_active",
     "bias_preload",
     "bias_funnel_radius",
-    "bias_funnel_clipped",
+    "bias_outside_funnel",
     "saturated",
 )
 """Signals every DSC variant logs (load-referred units: rad, rad/s, N·m; flags 0/1)."""
@@ -359,7 +361,7 @@ class DynamicSurfaceController:
         demand_lp = self._demand_lp
         bias = self.bias
         if bias is not None:
-            bias.update(measurement.time, z, demand_lp)
+            bias.update(measurement.time, z, demand_lp, [w - x2 for w in omega_motor])
             omega = bias.omega_list
             beta = bias.beta
         else:
@@ -435,7 +437,7 @@ class DynamicSurfaceController:
             0.0 if bias is None else float(bias.active),
             0.0 if bias is None else bias.preload,
             0.0 if bias is None else bias.funnel_radius,
-            0.0 if bias is None else bias.funnel_clipped,
+            0.0 if bias is None else bias.outside_funnel,
             saturated,
         )  # fmt: skip
         return ControlOutput(
@@ -484,6 +486,7 @@ def make_dsc(
             bias_params,
             backlash_half_width=design.backlash_half_width,
             mesh_stiffness=design.mesh_stiffness,
+            motor_inertia=design.motor_inertia,
             period=control_period,
         )
     return DynamicSurfaceController(

@@ -163,11 +163,8 @@ def inverse_transform(
     return delta_upper * w - delta_lower * (1.0 - w)
 
 
-def transform_scalar(eta: float, delta_lower: float, delta_upper: float, margin: float) -> float:
-    """ξ(η) for one float, with η first clipped to [−δ + margin, δ̄ − margin].
-
-    The clip keeps the controller finite when noise or a fault pushes an error past its funnel
-    (ours: a controller must not emit inf); callers report the clip as a funnel violation.
+def transform_scalar(eta: float, delta_lower: float, delta_upper: float) -> float:
+    """ξ(η) = ½·ln(η + δ) − ½·ln(δ̄ − η) for one float: the implementation the bias law uses.
 
     Parameters
     ----------
@@ -175,16 +172,37 @@ def transform_scalar(eta: float, delta_lower: float, delta_upper: float, margin:
         η = e/ρ.
     delta_lower, delta_upper : float
         δ, δ̄ > 0.
-    margin : float
-        Distance kept from each bound, > 0, dimensionless.
+
+    Returns
+    -------
+    float
+        ξ, finite inside (−δ, δ̄); −inf at or below −δ, +inf at or above δ̄ (no clip: a law
+        built on ξ must keep η inside, docs/method.md §5).
     """
-    lo = -delta_lower + margin
-    hi = delta_upper - margin
-    if eta < lo:
-        eta = lo
-    elif eta > hi:
-        eta = hi
-    return 0.5 * (math.log(eta + delta_lower) - math.log(delta_upper - eta))
+    lo = eta + delta_lower
+    hi = delta_upper - eta
+    if lo <= 0.0:
+        return -math.inf
+    if hi <= 0.0:
+        return math.inf
+    return 0.5 * (math.log(lo) - math.log(hi))
+
+
+def transform_slope_scalar(eta: float, delta_lower: float, delta_upper: float) -> float:
+    """∂ξ/∂η = ½·(1/(η + δ) + 1/(δ̄ − η)) for one float, inside (−δ, δ̄); +inf outside.
+
+    Parameters
+    ----------
+    eta : float
+        η = e/ρ.
+    delta_lower, delta_upper : float
+        δ, δ̄ > 0.
+    """
+    lo = eta + delta_lower
+    hi = delta_upper - eta
+    if lo <= 0.0 or hi <= 0.0:
+        return math.inf
+    return 0.5 * (1.0 / lo + 1.0 / hi)
 
 
 __all__ = [
@@ -195,4 +213,5 @@ __all__ = [
     "transform",
     "transform_derivative",
     "transform_scalar",
+    "transform_slope_scalar",
 ]
