@@ -118,9 +118,9 @@ class MotorWESNParams(WESNParams):
 
     Off by default (ours, docs/method.md): on a mesh much stiffer than the loop the mean motor
     and the load move as one body, WESN_i (adapted with e4) and WESN_m (with e2) then learn the
-    same torque and drift against each other along the direction that keeps their sum. On the
-    identified lumped plant (docs/method.md) enabling it with the load network's gains made the
-    steady RMS error ~7x larger; slowed and leaky (Γ = 50, σ = 1) it was still ~15 % worse.
+    same torque and drift against each other along the direction that keeps their sum; the
+    measurement that keeps it off, and the command that repeats it, are in docs/method.md §4
+    (deviation 3).
 
     Attributes
     ----------
