@@ -238,3 +238,12 @@ def test_surface_errors_stay_bounded(stiff_runs):
             rms = np.sqrt(np.mean(sig[first] ** 2))
             assert np.max(np.abs(sig[second])) < 3.0 * peak, (name, key)
             assert np.sqrt(np.mean(sig[second] ** 2)) < 2.0 * rms, (name, key)
+
+
+def test_proposed_engagement_funnel_holds_while_the_bias_is_on(stiff_runs):
+    # docs/method.md §5: the law keeps every engagement error inside ±ρ(t) while on, with no
+    # clip (a tick outside would be flagged), and it does switch on around each reversal.
+    s = stiff_runs["proposed"].signals
+    on = s["bias_active"] > 0
+    assert on.mean() > 0.1
+    assert np.all(s["bias_outside_funnel"][on] == 0.0)
