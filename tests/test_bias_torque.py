@@ -21,7 +21,8 @@ ALPHA = 1.0e-3
 
 def _law(**kw):
     return AdaptiveBiasTorque(
-        AdaptiveBiasParams(**kw), backlash_half_width=ALPHA, mesh_stiffness=1e6, motor_inertia=0.05, period=T
+        AdaptiveBiasParams(**kw), backlash_half_width=ALPHA, mesh_stiffness=1e6,
+        motor_inertia=0.05, period=T,
     )
 
 
@@ -224,7 +225,8 @@ def test_wide_gap_ramp_crosses_the_free_play_at_the_crossing_speed():
     z = np.zeros(4)
     ticks = {}
     for alpha in (ALPHA, 4 * ALPHA):
-        law = AdaptiveBiasTorque(p, backlash_half_width=alpha, mesh_stiffness=1e6, motor_inertia=0.05, period=T)
+        law = AdaptiveBiasTorque(p, backlash_half_width=alpha, mesh_stiffness=1e6,
+                                 motor_inertia=0.05, period=T)
         _, beta = _switches_and_beta(law, np.zeros(200), z)
         ticks[alpha] = int(np.argmax(beta >= 1.0)) + 1  # ticks from switch-on to beta = 1
     assert ticks[ALPHA] * T == pytest.approx(p.ramp_time, abs=T)
