@@ -211,7 +211,8 @@ class AdaptiveBiasTorque:
     After each :meth:`update`, the attributes ``omega`` (ndarray (4,), N·m load side), ``beta``
     (activation in [0, 1]), ``preload`` (T̂_b, N·m), ``funnel_radius`` (ρ, rad), ``active``
     (target state), ``flank`` (â_i, rad, list of 4), ``engagement_error`` (e_i, rad, list of 4)
-    and ``outside_funnel`` (1.0 if some |η_i| >= 1 while on) hold this tick's values.
+    ``outside_funnel`` (1.0 if some |η_i| >= 1 while on) and ``flanks_measured`` (how many of
+    the four flanks have been measured, 0..4, as a float) hold this tick's values.
     ``gap_factor`` (g >= 1), ``ramp_time`` and ``min_dwell`` (s) are the values in use after
     the gap scaling; ``torque_on`` and ``torque_off`` (N·m) the thresholds.
 
@@ -278,6 +279,7 @@ class AdaptiveBiasTorque:
         self.preload = self.params.initial_preload
         self.funnel_radius = self.rho0
         self.outside_funnel = 0.0
+        self.flanks_measured = 0.0
         self.omega = np.zeros(4)
         self.omega_list = [0.0, 0.0, 0.0, 0.0]
         self.flank = [self.alpha] * 4
@@ -369,6 +371,8 @@ class AdaptiveBiasTorque:
                             z_rate is None or abs(float(z_rate[i])) <= still):
                         alpha_flank[i] += gain_a * (zi - deflection - alpha_flank[i])
                         self._flank_samples[i] += 1
+                        if self._flank_samples[i] == self._samples_needed:
+                            self.flanks_measured += 1.0
         if self.active:
             self.beta = min(1.0, self.beta + self._beta_step)
         else:
@@ -462,6 +466,7 @@ class ConstantBiasTorque:
         self.preload = self.params.torque
         self.funnel_radius = 0.0
         self.outside_funnel = 0.0
+        self.flanks_measured = 0.0
         self.omega = np.array(PAIR_SIGNS) * self.params.torque
         self.omega_list = self.omega.tolist()
 

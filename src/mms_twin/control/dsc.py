@@ -77,6 +77,7 @@ class BiasLaw(Protocol):
     preload: float
     funnel_radius: float
     outside_funnel: float
+    flanks_measured: float
     active: bool
 
     def reset(self) -> None: ...
@@ -229,6 +230,7 @@ SIGNAL_NAMES: tuple[str, ...] = (
     "bias_preload",
     "bias_funnel_radius",
     "bias_outside_funnel",
+    "bias_flanks_measured",
     "saturated",
 )
 """Signals every DSC variant logs (load-referred units: rad, rad/s, N·m; flags 0/1)."""
@@ -438,6 +440,7 @@ class DynamicSurfaceController:
             0.0 if bias is None else bias.preload,
             0.0 if bias is None else bias.funnel_radius,
             0.0 if bias is None else bias.outside_funnel,
+            0.0 if bias is None else bias.flanks_measured,
             saturated,
         )  # fmt: skip
         return ControlOutput(
