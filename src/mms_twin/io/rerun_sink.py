@@ -201,6 +201,14 @@ class _Tee:
         for stream in self._streams:
             stream.send_columns(*args, **kwargs)
 
+    def send_recording_name(self, *args: Any, **kwargs: Any) -> None:
+        for stream in self._streams:
+            stream.send_recording_name(*args, **kwargs)
+
+    def send_property(self, *args: Any, **kwargs: Any) -> None:
+        for stream in self._streams:
+            stream.send_property(*args, **kwargs)
+
     def flush(self, **kwargs: Any) -> None:
         self._streams[0].flush(**kwargs)
 
