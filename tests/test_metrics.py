@@ -34,6 +34,7 @@ def test_sine_error_matches_analytic_rms_iae_and_max():
     assert m["rms_error"] == pytest.approx(amplitude / np.sqrt(2), rel=1e-6)
     assert m["iae"] == pytest.approx(2 * amplitude / np.pi * duration, rel=1e-4)
     assert m["max_abs_error"] == pytest.approx(amplitude, rel=1e-4)
+    assert np.isnan(m.pop("reversal_peak_error")), "no reversal in this trace: no data"
     assert all(isinstance(v, float) and np.isfinite(v) for v in m.values())
 
 
@@ -72,10 +73,10 @@ def test_reversal_peak_finds_the_injected_peak_and_ignores_others():
     assert m["max_abs_error"] == pytest.approx(9e-3)
 
 
-def test_no_reversal_gives_zero():
+def test_no_reversal_gives_no_data_not_zero():
     n = 100
     m = metrics(make_trace(n, error=np.ones(n), reference_velocity=np.ones(n)))
-    assert m["reversal_peak_error"] == 0.0 and m["reversal_count"] == 0.0
+    assert np.isnan(m["reversal_peak_error"]) and m["reversal_count"] == 0.0
 
 
 def test_reversal_indices_skip_holds_and_start_from_rest():
@@ -110,12 +111,26 @@ def test_nonfinite_tail_is_ignored_not_propagated():
     error[-1] = np.nan
     m = metrics(make_trace(n, error=error))
     assert m["rms_error"] == pytest.approx(1e-3) and m["nonfinite_ticks"] == 1.0
+    assert np.isnan(m.pop("reversal_peak_error")), "no reversal in this trace: no data"
     assert all(np.isfinite(v) for v in m.values())
 
 
-def test_empty_trace_gives_zeros():
+COUNTS = {"reversal_count", "nonfinite_ticks", "duration"}
+
+
+def test_empty_trace_gives_no_data_never_a_perfect_zero():
     m = metrics(make_trace(0))
-    assert all(v == 0.0 for v in m.values())
+    assert all(m[k] == 0.0 for k in COUNTS)
+    assert all(np.isnan(v) for k, v in m.items() if k not in COUNTS), m
+
+
+def test_an_empty_steady_window_is_no_data():
+    n = 100  # 0.1 s of data, steady window from 1 s: nothing in it
+    m = compute_metrics(make_trace(n, error=np.full(n, 1e-3)), backlash_half_width=ALPHA,
+                        steady_start=1.0, control_period=T)
+    assert m["rms_error"] == pytest.approx(1e-3)
+    for key in ("steady_rms_error", "steady_max_abs_error", "steady_iae"):
+        assert np.isnan(m[key]), key
 
 
 def test_bad_control_period_rejected():

@@ -1,25 +1,42 @@
 """The ``mms-twin`` command: a thin layer over ``run/``, ``plant/`` and ``io/``.
 
-Exit codes (docs/contracts.md): 0 ok; 1 envelope or bound violated under ``--check``; 2 invalid input
-(one line naming the file, the field and what was expected); 3 the simulation diverged; 130 a
-run stopped by Ctrl-C (what was recorded until then is written, marked ``interrupted``).
+Exit codes: :class:`mms_twin.exit_codes.ExitCode` (docs/contracts.md): 0 ok; 1 envelope or bound
+violated under ``--check``; 2 invalid input or environment (one line naming the file, the field
+and what was expected), or results complete but the recording failed; 3 the simulation diverged;
+4 internal error (one line; the traceback only under ``--debug``); 130/143 a run stopped by
+SIGINT/SIGTERM (what was recorded until then is written, marked ``interrupted``). :func:`main`
+is the one place that turns exceptions into these codes.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shlex
 import sys
+import traceback
 from collections.abc import Sequence
 from pathlib import Path
 
-EXIT_OK, EXIT_ENVELOPE, EXIT_INVALID, EXIT_DIVERGED = 0, 1, 2, 3
+from mms_twin.exit_codes import ExitCode, InvalidInput, interrupt_code, terminate_on_sigterm
+
+# the codes by their older names, for call sites not yet using ExitCode (one source: ExitCode)
+EXIT_OK, EXIT_ENVELOPE, EXIT_INVALID, EXIT_DIVERGED = (
+    ExitCode.OK, ExitCode.CHECK_FAILED, ExitCode.INVALID, ExitCode.DIVERGED,
+)
 
 
-def _fail(message: str, code: int = EXIT_INVALID) -> int:
+def _fail(message: str, code: ExitCode = ExitCode.INVALID) -> ExitCode:
     print(f"mms-twin: error: {message}", file=sys.stderr)
     return code
+
+
+def _num(value: float | None, spec: str = ".3e", unit: str = " rad") -> str:
+    """``value`` formatted, or ``n/a (no data)`` for a metric computed over no data."""
+    if value is None or not math.isfinite(value):
+        return "n/a (no data)"
+    return f"{value:{spec}}{unit}"
 
 
 def _unknown_controllers(names: Sequence[str]) -> str:
@@ -47,17 +64,20 @@ def _load(path: str):
 def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from mms_twin.run.runner import default_out_dir, run_scenario
 
-    scenario = _load(args.scenario)
-    if args.controller:
-        error = _unknown_controllers([args.controller])
+    if args.controller is not None:
+        error = _unknown_controllers([args.controller] if args.controller.strip() else [])
         if error:
             return _fail(f"--controller: {error}")
+    if args.connect is not None:
+        from mms_twin.io.rerun_sink import check_viewer_url
+
+        error = check_viewer_url(args.connect)
+        if error:
+            return _fail(f"--connect: {error}")
+    scenario = _load(args.scenario)
+    if args.controller is not None:
         scenario = scenario.with_controller(args.controller)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        return _fail(f"--out: cannot create the output directory {out_dir} ({err.strerror})")
     outcome = run_scenario(
         scenario,
         out_dir=out_dir,
@@ -66,22 +86,31 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
         check=args.check,
         quiet=args.quiet,
         command=_command_line(argv),
+        force=args.force,
     )
     s, m = outcome.summary, outcome.summary["metrics"]
     print(
         f"{scenario.name} [{scenario.controller}, {s['plant']}] {s['termination']}: "
         f"{s['sim_time_s']:.3f} of {scenario.duration:g} s simulated in {s['wall_time_s']:.2f} s"
     )
-    if s["termination"] != "completed":
+    completed = s["termination"] == "completed"
+    if not completed:
         print(f"  {s['message']}; the files hold what was recorded until then", file=sys.stderr)
+    fraction = m["envelope_violation_fraction"]
+    if not completed:
+        envelope = f"envelope not judged (run {s['termination']})"
+    else:
+        envelope = (f"envelope {'ok' if s['envelope_ok'] else 'VIOLATED'} "
+                    f"({_num(fraction, '.2%', '')} of samples outside)")
     print(
-        f"  rms error {m['rms_error']:.3e} rad, max |e| {m['max_abs_error']:.3e} rad, "
-        f"reversal peak {m['reversal_peak_error']:.3e} rad, "
-        f"envelope {'ok' if s['envelope_ok'] else 'VIOLATED'} "
-        f"({m['envelope_violation_fraction']:.2%} of samples outside)"
+        f"  rms error {_num(m['rms_error'])}, max |e| {_num(m['max_abs_error'])}, "
+        f"reversal peak {_num(m['reversal_peak_error'])}, {envelope}"
     )
     for key, c in s["bound_checks"].items():
-        print(f"  {key} {c['value']:.3e} <= {c['bound']:.3e}: {'ok' if c['ok'] else 'FAILED'}")
+        if c["value"] is None:
+            print(f"  {key} <= {c['bound']:.3e}: FAILED, {c['reason']}")
+        else:
+            print(f"  {key} {c['value']:.3e} <= {c['bound']:.3e}: {'ok' if c['ok'] else 'FAILED'}")
     files = [f for f in s["files"].values() if f]
     print(f"results in {out_dir}/: {', '.join(files)}")
     if s["files"]["recording"]:
@@ -94,7 +123,7 @@ def _cmd_validate(args: argparse.Namespace, argv: Sequence[str]) -> int:
         from mms_twin.run.schema_doc import scenario_reference
 
         print(scenario_reference(), end="")
-        return EXIT_OK
+        return ExitCode.OK
     if not args.scenarios:
         return _fail("validate: give one or more SCENARIO files (or --reference)")
     for path in args.scenarios:
@@ -109,14 +138,13 @@ def _cmd_validate(args: argparse.Namespace, argv: Sequence[str]) -> int:
             f"{scenario.duration} s, {scenario.reference.kind} reference"
             f"{', CI' if scenario.check.ci else ''})"
         )
-    return EXIT_OK
+    return ExitCode.OK
 
 
 def _cmd_compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from mms_twin.control.registry import CONTROLLER_NAMES
     from mms_twin.run.compare import compare
 
-    scenario = _load(args.scenario)
     names = (
         [n.strip() for n in args.controllers.split(",") if n.strip()]
         if args.controllers is not None
@@ -125,21 +153,28 @@ def _cmd_compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
     error = _unknown_controllers(names)
     if error:
         return _fail(f"--controllers: {error}")
+    if args.seeds < 1:
+        return _fail(f"--seeds: must be >= 1, got {args.seeds}")
+    if args.jobs is not None and args.jobs < 1:
+        return _fail(f"--jobs: must be >= 1, got {args.jobs}")
+    scenario = _load(args.scenario)
+    if not scenario.outputs.trace:
+        return _fail(f"{args.scenario}: outputs.trace: compare needs trace = true (its plots read the traces)")
     out_dir = Path(args.out) if args.out else Path(os.environ.get("MMS_TWIN_RUNS", "runs")) / f"{scenario.name}-compare"
     print(f"comparing {', '.join(names)} on {scenario.name}"
           f"{f' over {args.seeds} seeds' if args.seeds > 1 else ''} ...")
-    if args.seeds < 1:
-        return _fail(f"--seeds: must be >= 1, got {args.seeds}")
-    if not scenario.outputs.trace:
-        return _fail(f"{args.scenario}: outputs.trace: compare needs trace = true (its plots read the traces)")
     summaries = compare(
         scenario, names, out_dir=out_dir, seeds=args.seeds, jobs=args.jobs,
-        scheduler=args.scheduler, command=_command_line(argv),
+        scheduler=args.scheduler, command=_command_line(argv), force=args.force,
     )
     print((out_dir / "comparison.md").read_text())
     print(f"results in {out_dir}/: comparison.json, comparison.md, *.png, one folder per controller")
-    diverged = [n for n, s in summaries.items() if s["termination"] == "diverged"]
-    return EXIT_DIVERGED if diverged else EXIT_OK
+    ends = {s["termination"] for s in summaries.values()}
+    if "interrupted" in ends:
+        return ExitCode.INTERRUPTED
+    if "errored" in ends:
+        return ExitCode.INTERNAL
+    return ExitCode.DIVERGED if "diverged" in ends else ExitCode.OK
 
 
 def _cmd_model(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -148,6 +183,8 @@ def _cmd_model(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from mms_twin.plant import model_tools
     from mms_twin.plant.geometry import GearTrainSpec
 
+    if args.model_command == "render" and not (args.width > 0 and args.height > 0):
+        return _fail(f"model render: --width and --height must be > 0, got {args.width}x{args.height}")
     geometry = _load(args.scenario).plant.geometry if getattr(args, "scenario", None) else GearTrainSpec()
     if args.model_command == "check":
         print(model_tools.check(geometry))
@@ -169,7 +206,7 @@ def _cmd_model(args: argparse.Namespace, argv: Sequence[str]) -> int:
             path = Path(args.out) if args.out else DEFAULT_IDENTIFIED_PATH
             write_identified(report, path)
             print(f"wrote {path}")
-    return EXIT_OK
+    return ExitCode.OK
 
 
 def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -182,7 +219,7 @@ def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
         return _fail(f"--seconds: must be > 0, got {args.seconds}")
 
     print(bench(seconds=args.seconds, controller=args.controller))
-    return EXIT_OK
+    return ExitCode.OK
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -202,6 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     live.add_argument("--connect", metavar="URL", help="stream to a running Rerun viewer (rerun+http://host:9876/proxy)")
     p.add_argument("--check", action="store_true", help="exit 1 if the envelope or a [check] bound is violated")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--force", action="store_true",
+                   help="replace an earlier run in the output folder (default: refuse, exit 2)")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("validate", help="check scenario files against the schema")
@@ -218,6 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="runs per controller, seeds SEED..SEED+N-1 from the scenario's seed; the table shows means")
     p.add_argument("--jobs", type=int, metavar="N", help="local worker processes (default: cores)")
     p.add_argument("--scheduler", metavar="ADDR", help="Dask scheduler address, to run on a cluster")
+    p.add_argument("--force", action="store_true",
+                   help="replace an earlier comparison in the output folder (default: refuse, exit 2)")
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("model", help="the gear-train model: check, export, identify")
@@ -241,20 +282,59 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per measurement")
     p.add_argument("--controller", default="proposed", help="controller for the closed-loop figures")
     p.set_defaults(func=_cmd_bench)
+    _add_debug(parser, sub)
     return parser
 
 
+def _add_debug(parser: argparse.ArgumentParser, sub: argparse._SubParsersAction) -> None:
+    """``--debug`` before or after the command (and the model action)."""
+    text = "on an internal error, print the traceback (for a bug report)"
+    parser.add_argument("--debug", action="store_true", help=text)
+    for p in sub.choices.values():
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=text)
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for q in action.choices.values():
+                    q.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=text)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; the only place exceptions become exit codes (docs/contracts.md)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
+    debug = "--debug" in argv
+    try:
+        terminate_on_sigterm()
+        args = build_parser().parse_args(argv)  # usage errors: argparse's SystemExit(2)
+        return int(args.func(args, argv))
+    except KeyboardInterrupt as exc:
+        code = interrupt_code(exc)
+        by = "SIGTERM" if code == ExitCode.TERMINATED else "SIGINT"
+        print(f"mms-twin: interrupted ({by}) outside the simulation loop; nothing of this run was written",
+              file=sys.stderr)
+        return code
+    except Exception as exc:  # noqa: BLE001 - the top-level handler
+        return _handle(exc, debug=debug)
+
+
+def _handle(exc: Exception, *, debug: bool) -> ExitCode:
+    """One line and the exit code for an exception that reached the top."""
+    from mms_twin.io.run_dir import OutputDirError
     from mms_twin.run.scenario import ScenarioError
 
-    try:
-        return args.func(args, argv)
-    except ScenarioError as err:
-        return _fail(str(err))
-    except FileNotFoundError as err:
-        return _fail(f"{err.filename}: no such file")
+    if isinstance(exc, (ScenarioError, OutputDirError, InvalidInput)):
+        return _fail(str(exc))
+    if isinstance(exc, IsADirectoryError):
+        return _fail(f"{exc.filename}: is a folder, expected a file")
+    if isinstance(exc, FileNotFoundError):
+        return _fail(f"{exc.filename}: no such file")
+    if isinstance(exc, OSError):  # the environment: permissions, a full disk, a lost network
+        where = f"{exc.filename}: " if exc.filename else ""
+        return _fail(f"{where}{exc.strerror or ' '.join(str(exc).split())}")
+    if debug:
+        traceback.print_exc()
+    reason = " ".join(str(exc).split())
+    hint = "" if debug else " (run again with --debug for the traceback)"
+    return _fail(f"internal error, please report it: {type(exc).__name__}: {reason}{hint}", ExitCode.INTERNAL)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ import numpy.typing as npt
 
 from mms_twin.io.trace import motor_columns
 
-__all__ = ["REVERSAL_WINDOW", "compute_metrics", "reversal_indices"]
+__all__ = ["NO_DATA", "REVERSAL_WINDOW", "compute_metrics", "reversal_indices"]
 
 REVERSAL_WINDOW = 0.2
 """s, how long after a reversal of dy_d/dt its peak error is looked for (issue 4)."""
@@ -50,12 +50,21 @@ def reversal_indices(reference_velocity: npt.ArrayLike) -> npt.NDArray[np.intp]:
     return nonzero[1:][flips]
 
 
+NO_DATA = float("nan")
+"""The value of a metric computed over no data (``null`` in summary.json, NaN in memory and in
+Parquet): never 0, which would read as a perfect result."""
+
+
 def _rms(x: _Array) -> float:
-    return float(np.sqrt(np.mean(x * x))) if x.size else 0.0
+    return float(np.sqrt(np.mean(x * x))) if x.size else NO_DATA
 
 
 def _max_abs(x: _Array) -> float:
-    return float(np.max(np.abs(x))) if x.size else 0.0
+    return float(np.max(np.abs(x))) if x.size else NO_DATA
+
+
+def _sum_abs(x: _Array, dt: float) -> float:
+    return float(np.sum(np.abs(x)) * dt) if x.size else NO_DATA
 
 
 def _motor_stack(trace: Mapping[str, _Array], pattern: str) -> _Array:
@@ -71,7 +80,7 @@ def _mesh_contact(trace: Mapping[str, npt.ArrayLike], n: int) -> tuple[float, fl
     """(share of ticks with any mesh open, mean sign changes of the mesh torque per motor)."""
     names = [f"mesh{i}_torque" for i in range(1, 5)]
     if n == 0 or not all(name in trace for name in names):
-        return 0.0, 0.0
+        return NO_DATA, NO_DATA
     mesh = np.stack([np.asarray(trace[name], dtype=np.float64) for name in names])
     mesh = np.where(np.isfinite(mesh), mesh, 0.0)
     open_ = np.abs(mesh) <= MESH_OPEN_TORQUE
@@ -127,9 +136,11 @@ def compute_metrics(
         ``flank_changes``: mean number of times per motor the transmitted torque changes sign,
         i.e. the pinion crosses the gap to the other flank (the paper's "vibration in the
         backlash band"; 2 per reversal of the drive is the least a train without bias needs);
-        ``max_penetration`` (m, 0 without the column); ``duration`` (s, n·T);
+        ``max_penetration`` (m, NaN without the column); ``duration`` (s, n·T);
         ``nonfinite_ticks``: ticks with a non-finite error (left out of every metric).
-        A metric without data (no reversal, empty steady window, empty trace) is 0.0.
+        A metric without data (no reversal, empty steady window, empty trace) is NaN
+        (``NO_DATA``, written as ``null``), never 0; counts (``reversal_count``,
+        ``nonfinite_ticks``) and ``duration`` are 0 then.
 
     Raises
     ------
@@ -165,19 +176,19 @@ def compute_metrics(
     e_steady = error[steady]
 
     n_ok = int(finite.sum())
-    violation = float(np.count_nonzero(abs_e[finite] >= envelope[finite]) / n_ok) if n_ok else 0.0
+    violation = float(np.count_nonzero(abs_e[finite] >= envelope[finite]) / n_ok) if n_ok else NO_DATA
 
     reversals = reversal_indices(ref_velocity)
-    peak = 0.0
+    peak = NO_DATA
     # time increases by one period per tick, so each window is a slice found by bisection.
     stops = np.searchsorted(time, time[reversals] + reversal_window, side="right")
     for start, stop in zip(reversals, stops):
         window = abs_e[start:stop][finite[start:stop]]
         if window.size:
-            peak = max(peak, float(window.max()))
+            peak = float(window.max()) if np.isnan(peak) else max(peak, float(window.max()))
 
     def integral(x: _Array) -> float:
-        return float(np.sum(x[np.isfinite(x)]) * dt)
+        return float(np.sum(x[np.isfinite(x)]) * dt) if x.size else NO_DATA
 
     in_band = np.any(np.abs(backlash) < backlash_half_width, axis=0)
     open_fraction, flank_changes = _mesh_contact(trace, time.size)
@@ -188,20 +199,20 @@ def compute_metrics(
     return {
         "rms_error": _rms(e_ok),
         "max_abs_error": _max_abs(e_ok),
-        "iae": float(np.sum(np.abs(e_ok)) * dt),
+        "iae": _sum_abs(e_ok, dt),
         "steady_rms_error": _rms(e_steady),
         "steady_max_abs_error": _max_abs(e_steady),
-        "steady_iae": float(np.sum(np.abs(e_steady)) * dt),
+        "steady_iae": _sum_abs(e_steady, dt),
         "envelope_violation_fraction": violation,
         "reversal_peak_error": peak,
         "reversal_count": float(reversals.size),
         "bias_impulse": integral(np.abs(bias).sum(axis=0)),
         "bias_copper_integral": integral((bias * bias).sum(axis=0)),
         "control_energy": integral((torque * torque).sum(axis=0)),
-        "band_time_fraction": float(np.count_nonzero(in_band) / n) if n else 0.0,
+        "band_time_fraction": float(np.count_nonzero(in_band) / n) if n else NO_DATA,
         "mesh_open_fraction": open_fraction,
         "flank_changes": flank_changes,
-        "max_penetration": float(penetration.max()) if penetration.size else 0.0,
+        "max_penetration": float(penetration.max()) if penetration.size else NO_DATA,
         "duration": n * dt,
         "nonfinite_ticks": float(n - n_ok),
     }

@@ -53,11 +53,19 @@ _MOTOR_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728")
 _CONTROLLER_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f")
 
 
-def markdown_table(metrics_by_controller: Mapping[str, Mapping[str, float]]) -> str:
+def markdown_table(
+    metrics_by_controller: Mapping[str, Mapping[str, float]],
+    status: Mapping[str, str] | None = None,
+) -> str:
     """A Markdown table, one row per controller, columns :data:`TABLE_COLUMNS`.
 
-    A metric a controller did not report shows as ``–``.
+    ``status`` maps a controller to how its run ended (``completed``, ``diverged``,
+    ``interrupted``, ``errored``, possibly with where); anything but ``completed`` is written in
+    bold capitals next to the controller's name, so a diverged run's numbers are never read as a
+    result. A metric a controller did not report, or computed over no data (``None``/NaN),
+    shows as ``–``.
     """
+    status = status or {}
     # A literal '|' would end a cell: escape it (GitHub-flavoured Markdown).
     header = "| controller | " + " | ".join(h.replace("|", r"\|") for _, h, _, _ in TABLE_COLUMNS) + " |"
     rule = "|---|" + "---:|" * len(TABLE_COLUMNS)
@@ -67,7 +75,14 @@ def markdown_table(metrics_by_controller: Mapping[str, Mapping[str, float]]) -> 
         for key, _, scale, fmt in TABLE_COLUMNS:
             value = metrics.get(key)
             cells.append("–" if value is None or not np.isfinite(value) else fmt.format(value * scale))
-        lines.append(f"| `{name}` | " + " | ".join(cells) + " |")
+        state = status.get(name, "completed")
+        if state != "completed":
+            kind, _, detail = state.partition(":")
+            detail = " ".join(detail.split()).replace("|", r"\|")
+            label = f"`{name}` **{kind.upper()}**" + (f" ({detail})" if detail else "")
+        else:
+            label = f"`{name}`"
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -79,6 +94,7 @@ def write_comparison(
     backlash_half_width: float,
     command: str,
     note: str = "",
+    status: Mapping[str, str] | None = None,
 ) -> dict[str, Path]:
     """Write the comparison files for one scenario run with several controllers.
 
@@ -97,6 +113,8 @@ def write_comparison(
         The shell command that regenerates this report (quoted in ``comparison.md``).
     note : str, optional
         A sentence placed under the table (e.g. how many seeds the metrics average).
+    status : mapping controller name -> str, optional
+        How each controller's run ended (see :func:`markdown_table`); default all completed.
 
     Returns
     -------
@@ -113,7 +131,7 @@ def write_comparison(
     paths = {"json": write_json(out / "comparison.json", metrics)}
     md = (
         f"# Controller comparison: `{scenario_name}`\n\n"
-        + markdown_table(metrics)
+        + markdown_table(metrics, status)
         + "\nErrors are load side (e = θ_m − y_d); torques and energies are motor side. "
         "Plots: `error.png`, `reversal.png`, `metrics.png`.\n\n"
         + (f"{note}\n\n" if note else "")
@@ -250,7 +268,8 @@ def _metrics_figure(metrics: Mapping[str, Mapping[str, float]], scenario_name: s
     x = np.arange(len(names))
     for ax, key in zip(axes, _BAR_METRICS):
         header, scale = info[key]
-        values = np.array([metrics[c].get(key, np.nan) * scale for c in names], dtype=float)
+        raw = [metrics[c].get(key) for c in names]
+        values = np.array([np.nan if v is None else v * scale for v in raw], dtype=float)
         bars = ax.bar(x, np.nan_to_num(values), color=[_color(k) for k in range(len(names))])
         ax.bar_label(bars, labels=[f"{v:.3g}" if np.isfinite(v) else "–" for v in values], fontsize=7)
         ax.set_title(header, fontsize=9)

@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import os
 import re
-import warnings
+import socket
+import urllib.parse
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -38,7 +39,39 @@ from mms_twin.io.trace import CTRL_PREFIX, motor_columns
 if TYPE_CHECKING:
     import mujoco
 
-__all__ = ["JOINT_NAMES", "TIMELINE", "RerunSink", "body_meshes", "wesn_signal_columns"]
+__all__ = ["JOINT_NAMES", "TIMELINE", "RerunSink", "body_meshes", "check_viewer_url", "wesn_signal_columns"]
+
+CONNECT_TIMEOUT = 1.0
+"""s, how long the sink tries to reach a ``connect_url`` viewer before giving it up."""
+FLUSH_TIMEOUT = 2.0
+"""s, how long :meth:`RerunSink.close` waits for a live viewer to take the data."""
+
+_VIEWER_SCHEMES = ("rerun", "rerun+http", "rerun+https")
+
+
+def check_viewer_url(url: str) -> str:
+    """``''`` if ``url`` is a Rerun viewer address (``rerun+http://host:port/proxy``), else the
+    one-line reason it is not."""
+    parsed = urllib.parse.urlsplit(url)
+    if parsed.scheme not in _VIEWER_SCHEMES or not parsed.hostname:
+        return (f"expected a Rerun viewer address like rerun+http://127.0.0.1:9876/proxy "
+                f"(scheme {', '.join(_VIEWER_SCHEMES)}), got {url!r}")
+    try:
+        parsed.port
+    except ValueError:
+        return f"invalid port in {url!r}"
+    return ""
+
+
+def _unreachable(url: str, timeout: float) -> str:
+    """``''`` if a TCP connection to the viewer at ``url`` opens within ``timeout`` s, else why not."""
+    parsed = urllib.parse.urlsplit(url)
+    port = parsed.port or (443 if parsed.scheme == "rerun+https" else 9876)
+    try:
+        with socket.create_connection((parsed.hostname, port), timeout=timeout):
+            return ""
+    except OSError as err:
+        return f"viewer {url} unreachable ({err.strerror or err})"
 
 TIMELINE = "sim_time"
 """Name of the Rerun timeline (a duration, s of simulated time)."""
@@ -255,8 +288,10 @@ class RerunSink:
         self._columns: tuple[str, ...] | None = None
         self._closed = False
         self.stream_error: str | None = None
-        """Why streaming to a viewer failed at close (``None``: it did not)."""
-        self.flush_timeout = 30.0
+        """Why streaming to a viewer failed (``None``: it did not). An unreachable
+        ``connect_url`` is given up in the constructor within ``CONNECT_TIMEOUT`` (the file sink
+        goes on); a viewer that goes away shows at :meth:`close`."""
+        self.flush_timeout = FLUSH_TIMEOUT
         """s, how long :meth:`close` waits for the sinks to take the data."""
 
         self._path = Path(recording_path) if recording_path is not None else None
@@ -269,7 +304,11 @@ class RerunSink:
             rr.spawn(port=spawn_port, connect=False)
             sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{spawn_port}/proxy"))
         if connect_url is not None:
-            sinks.append(rr.GrpcSink(connect_url))
+            problem = check_viewer_url(connect_url) or _unreachable(connect_url, CONNECT_TIMEOUT)
+            if problem:
+                self.stream_error = problem  # give the viewer up now; the file sink goes on
+            else:
+                sinks.append(rr.GrpcSink(connect_url))
         if self._partial is not None:
             self._partial.parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(self._partial))
@@ -571,12 +610,27 @@ class RerunSink:
         except RuntimeError as exc:
             # A viewer that went away must not cost the run its file: note it and carry on.
             self.stream_error = str(exc)
-            warnings.warn(f"Rerun stream failed, the recording file is still written: {exc}", stacklevel=2)
         finally:
             self._rec.disconnect()  # closes the file sink, writing its footer
         if self._partial is not None and self._path is not None:
+            if not self._partial.is_file() or self._partial.stat().st_size == 0:
+                raise OSError(f"the recording file {self._partial.name} was not written")
             os.replace(self._partial, self._path)
         return self._path
+
+    def abort(self) -> None:
+        """Give up after a failure: stop sending, close the sinks, delete the partial file.
+
+        Never raises; a later :meth:`close` does nothing.
+        """
+        self._closed = True
+        self.enabled = False
+        try:
+            self._rec.disconnect()
+        except Exception:  # noqa: BLE001 - already failing; leave nothing half-written
+            pass
+        if self._partial is not None:
+            self._partial.unlink(missing_ok=True)
 
     def __enter__(self) -> RerunSink:
         return self

@@ -5,6 +5,11 @@ from the resolved scenario), or tasks on a Dask cluster when a scheduler address
 controller sees the same seeds, hence the same noise and disturbance realisations. With several
 seeds (``seed, seed + 1, ...`` from the scenario's master seed) the table shows the mean of each
 metric and ``comparison_seeds.json`` keeps every run's metrics.
+
+The comparison owns its output folder like a run does (:func:`mms_twin.io.run_dir.claim_output_dir`):
+everything is written into a staging folder that replaces the target as a whole. A run that
+diverged, was interrupted or raised is marked as such in the table (``errored`` for one that
+raised: the others still run), never shown as a plain row of numbers.
 """
 
 from __future__ import annotations
@@ -17,22 +22,58 @@ from typing import Any
 
 import numpy as np
 
+from mms_twin.exit_codes import InvalidInput
 from mms_twin.io.report import write_comparison
 from mms_twin.io.results import read_trace, write_json
+from mms_twin.io.run_dir import claim_output_dir
+from mms_twin.io.trace import standard_columns
 from mms_twin.run.runner import run_scenario
 from mms_twin.run.scenario import Scenario, parse_scenario
 
+SCHEDULER_TIMEOUT = 5.0
+"""s, how long ``--scheduler`` tries to reach the Dask scheduler."""
 
-def _run_one(scenario_data: dict[str, Any], controller: str, seed: int, out_dir: str) -> dict[str, Any]:
-    """Worker: rebuild the scenario from its resolved dict, run it, return its summary."""
-    scenario = parse_scenario({**scenario_data, "seed": seed}).with_controller(controller)
-    outcome = run_scenario(scenario, out_dir=out_dir, quiet=True)
-    return outcome.summary
+
+def _run_one(scenario_data: dict[str, Any], controller: str, seed: int, out_dir: str,
+             command: str | None = None) -> dict[str, Any]:
+    """Worker: rebuild the scenario from its resolved dict, run it, return its summary.
+
+    An exception becomes a summary with ``termination = "errored"`` and the reason as
+    ``message`` (no metrics), so one failing run does not cost the others theirs.
+    """
+    try:
+        scenario = parse_scenario({**scenario_data, "seed": seed}).with_controller(controller)
+        outcome = run_scenario(scenario, out_dir=out_dir, quiet=True, command=command,
+                               warn=lambda _: None)
+        return outcome.summary
+    except Exception as exc:  # noqa: BLE001 - reported in the table, never silently
+        reason = " ".join(str(exc).split())
+        return {"controller": controller, "seed": seed, "termination": "errored",
+                "message": f"{type(exc).__name__}: {reason}", "metrics": {}, "design": None}
 
 
 def _mean_metrics(runs: Sequence[dict[str, Any]]) -> dict[str, float]:
-    keys = runs[0]["metrics"].keys()
-    return {k: float(np.mean([r["metrics"][k] for r in runs])) for k in keys}
+    """Mean of each metric over the runs that have it (NaN, i.e. ``null``, when none has data)."""
+    keys = dict.fromkeys(k for r in runs for k in r["metrics"])
+    out = {}
+    for k in keys:
+        values = np.array([np.nan if r["metrics"].get(k) is None else r["metrics"][k] for r in runs
+                           if k in r["metrics"]], dtype=float)
+        out[k] = float(np.mean(values)) if values.size else float("nan")
+    return out
+
+
+def _status(runs: Sequence[dict[str, Any]]) -> str:
+    """``completed``, or the first run's that did not complete (``diverged at t = ...``)."""
+    for r in runs:
+        if r["termination"] != "completed":
+            seed = f" (seed {r['seed']})" if len(runs) > 1 else ""
+            return f"{r['termination']}{seed}: {r['message']}"
+    return "completed"
+
+
+def _empty_trace() -> dict[str, np.ndarray]:
+    return {name: np.zeros(0) for name in standard_columns([])}
 
 
 def compare(
@@ -45,6 +86,7 @@ def compare(
     scheduler: str | None = None,
     command: str = "",
     log: Callable[[str], None] = print,
+    force: bool = False,
 ) -> dict[str, dict[str, Any]]:
     """Run ``scenario`` once per controller and seed; write ``comparison.json`` (controller →
     metrics, averaged over seeds), ``comparison.md``, PNG plots (first seed) and, with several
@@ -58,56 +100,106 @@ def compare(
     jobs : int, optional
         Local worker processes (default: one per core, at most one per run).
     scheduler : str, optional
-        A Dask scheduler address (``tcp://host:8786``) to run on a cluster instead.
+        A Dask scheduler address (``tcp://host:8786``) to run on a cluster instead; it must
+        answer within ``SCHEDULER_TIMEOUT`` s.
+    force : bool, optional
+        Replace an earlier comparison in ``out_dir`` (default: refuse).
+
+    Raises
+    ------
+    mms_twin.io.run_dir.OutputDirError
+        Before any run, when ``out_dir`` cannot be used.
+    mms_twin.exit_codes.InvalidInput
+        When the scheduler cannot be reached or Dask is missing.
     """
     if seeds < 1:
         raise ValueError(f"compare.seeds must be >= 1, got {seeds}")
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    target = Path(out_dir)
+    with claim_output_dir(target, force=force) as staging:
+        summaries = _compare_into(scenario, controllers, staging=staging, target=target, seeds=seeds,
+                                  jobs=jobs, scheduler=scheduler, command=command, log=log)
+    return summaries
+
+
+def _compare_into(
+    scenario: Scenario,
+    controllers: Sequence[str],
+    *,
+    staging: Path,
+    target: Path,
+    seeds: int,
+    jobs: int | None,
+    scheduler: str | None,
+    command: str,
+    log: Callable[[str], None],
+) -> dict[str, dict[str, Any]]:
+    out_dir = staging
     data = scenario.resolved()
     seed_list = [scenario.seed + k for k in range(seeds)]
-    runs = {
-        (name, seed): str(out_dir / name if seeds == 1 else out_dir / name / f"seed{seed}")
+    rel = {
+        (name, seed): Path(name) if seeds == 1 else Path(name) / f"seed{seed}"
         for name in controllers
         for seed in seed_list
     }
+    runs = {key: str(out_dir / r) for key, r in rel.items()}
+    # each run's summary names where it will be, not the staging folder
+    commands = {key: f"mms-twin run {target / r / 'summary.json'} --out {target / r} --force"
+                for key, r in rel.items()}
     summaries: dict[tuple[str, int], dict[str, Any]] = {}
 
     def done(key: tuple[str, int], summary: dict[str, Any]) -> None:
         summaries[key] = summary
         name, seed = key
         label = name if seeds == 1 else f"{name} seed {seed}"
-        log(f"  {label}: {summary['termination']}, rms {summary['metrics']['rms_error']:.3g} rad "
-            f"({len(summaries)}/{len(runs)})")
+        rms = summary["metrics"].get("rms_error")
+        figure = f"rms {rms:.3g} rad" if rms is not None and np.isfinite(rms) else summary["message"]
+        log(f"  {label}: {summary['termination']}, {figure} ({len(summaries)}/{len(runs)})")
 
     if scheduler:
         try:
             from dask.distributed import Client
         except ImportError:
-            raise RuntimeError("--scheduler needs Dask: pip install 'dask[distributed]'") from None
-        with Client(scheduler) as client:
-            futures = {key: client.submit(_run_one, data, *key, d, pure=False) for key, d in runs.items()}
+            raise InvalidInput("--scheduler needs Dask: pip install 'dask[distributed]'") from None
+        try:
+            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
+        except (OSError, ValueError, TypeError) as err:
+            reason = " ".join(str(err).split())
+            raise InvalidInput(f"--scheduler: cannot reach {scheduler} within {SCHEDULER_TIMEOUT:g} s "
+                               f"({reason})") from None
+        with client:
+            futures = {key: client.submit(_run_one, data, *key, d, commands[key], pure=False)
+                       for key, d in runs.items()}
             for key, fut in futures.items():
                 done(key, fut.result())
     else:
         jobs = jobs or min(len(runs), os.cpu_count() or 1)
         if jobs <= 1:
             for key, d in runs.items():
-                done(key, _run_one(data, *key, d))
+                if any(r["termination"] == "interrupted" for r in summaries.values()):
+                    # Ctrl-C stopped the previous run: the rest are not started, and say so
+                    summaries[key] = {"controller": key[0], "seed": key[1], "termination": "interrupted",
+                                      "message": "not run (the comparison was interrupted)",
+                                      "metrics": {}, "design": None}
+                    continue
+                done(key, _run_one(data, *key, d, commands[key]))
         else:
             with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
-                futures = {pool.submit(_run_one, data, *key, d): key for key, d in runs.items()}
+                futures = {pool.submit(_run_one, data, *key, d, commands[key]): key for key, d in runs.items()}
                 for fut in concurrent.futures.as_completed(futures):
                     done(futures[fut], fut.result())
 
     first = seed_list[0]
+
+    def first_trace(name: str) -> dict[str, np.ndarray]:
+        path = Path(runs[(name, first)]) / "trace.parquet"
+        return read_trace(path) if path.is_file() else _empty_trace()
+
     results = {
-        name: (
-            _mean_metrics([summaries[(name, s)] for s in seed_list]),
-            read_trace(Path(runs[(name, first)]) / "trace.parquet"),
-        )
+        name: (_mean_metrics([summaries[(name, s)] for s in seed_list]), first_trace(name))
         for name in controllers
     }
+    status = {name: _status([summaries[(name, s)] for s in seed_list]) for name in controllers}
+    designs = [s["design"] for s in summaries.values() if s.get("design")]
     note = ""
     if seeds > 1:
         write_json(
@@ -120,8 +212,9 @@ def compare(
         out_dir,
         results,
         scenario_name=scenario.name,
-        backlash_half_width=summaries[(controllers[0], first)]["design"]["backlash_half_width"],
+        backlash_half_width=designs[0]["backlash_half_width"] if designs else 0.0,
         command=command,
         note=note,
+        status=status,
     )
     return {name: summaries[(name, first)] for name in controllers}

@@ -46,12 +46,16 @@ class LoopResult:
         Control ticks completed (rows in the trace).
     trace : TraceBuffer
         One row per completed tick, columns of :func:`mms_twin.io.trace.standard_columns`.
+    interrupt : KeyboardInterrupt or None
+        What stopped an interrupted run (a :class:`mms_twin.exit_codes.Terminated` for
+        SIGTERM), so the caller can pick the exit code; ``None`` otherwise.
     """
 
     termination: Termination
     message: str
     ticks: int
     trace: TraceBuffer
+    interrupt: KeyboardInterrupt | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,6 +126,7 @@ def run_loop(
     measurement = plant.reset(rng)
     state = plant.state()
     termination, message, last_chunk = Termination.COMPLETED, "", 0
+    interrupt: KeyboardInterrupt | None = None
     k = 0
     try:
         for k in range(n_ticks):
@@ -164,9 +169,10 @@ def run_loop(
     except PlantDivergedError as err:
         termination = Termination.DIVERGED
         message = f"simulation diverged at t = {err.time:.4f} s in {err.where}: {err}"
-    except KeyboardInterrupt:
-        termination = Termination.INTERRUPTED
-        message = f"interrupted at t = {signals.time[k]:.4f} s"
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM as mms_twin.exit_codes.Terminated
+        termination, interrupt = Termination.INTERRUPTED, exc
+        by = getattr(exc, "signal_name", "SIGINT")
+        message = f"interrupted at t = {signals.time[k]:.4f} s ({by})" if n_ticks else f"interrupted ({by})"
     if on_chunk is not None and len(trace) > last_chunk:
         on_chunk(trace, last_chunk, len(trace))
-    return LoopResult(termination, message, len(trace), trace)
+    return LoopResult(termination, message, len(trace), trace, interrupt)

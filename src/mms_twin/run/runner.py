@@ -1,33 +1,46 @@
 """One scenario run end to end: build, loop, metrics, result files, recording.
 
-:func:`run_scenario` is what ``mms-twin run`` calls. It writes ``summary.json``,
-``trace.parquet`` and ``recording.rrd`` into the output directory (docs/contracts.md), keeps
-what was recorded when the plant diverges, and returns a :class:`RunOutcome` whose ``exit_code``
-follows the CLI contract (0 ok, 1 envelope violated under ``check``, 3 diverged; 130 when
-stopped by Ctrl-C, with the rows recorded until then written as for a divergence).
+:func:`run_scenario` is what ``mms-twin run`` calls. It owns its output folder
+(:func:`mms_twin.io.run_dir.claim_output_dir`: every file is written into a fresh staging folder
+beside the target, which replaces the target as a whole at the end), writes ``summary.json``,
+``trace.parquet`` and ``recording.rrd`` (docs/contracts.md), keeps what was recorded when the
+plant diverges or the run is interrupted (SIGINT, SIGTERM), and returns a :class:`RunOutcome`
+whose ``exit_code`` is a :class:`mms_twin.exit_codes.ExitCode`.
+
+A failing recording or live stream (a Rerun error, a viewer gone, a full disk) never stops the
+simulation: the sink is dropped with one line on stderr, the failure is listed in
+``summary.json``'s ``sink_errors``, ``summary.json`` and ``trace.parquet`` are still written
+whole, and the exit code is 2 (``ExitCode.INVALID``: results complete, recording failed) unless a
+diverged, interrupted or failed-check run says more.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import shlex
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from mms_twin.exit_codes import ExitCode, interrupt_code
 from mms_twin.io.metrics import compute_metrics
-from mms_twin.io.results import versions, write_json, write_results
+from mms_twin.io.results import to_json_compatible, versions, write_json, write_results
+from mms_twin.io.run_dir import claim_output_dir
 from mms_twin.run.build import build_controller, design_model, make_plant, seeds
 from mms_twin.run.faults import FaultSchedule
 from mms_twin.run.loop import LoopResult, Signals, Termination, run_loop
 from mms_twin.run.progress import Progress
 from mms_twin.run.scenario import Scenario
 
-EXIT_OK, EXIT_ENVELOPE, EXIT_INVALID, EXIT_DIVERGED = 0, 1, 2, 3
-EXIT_INTERRUPTED = 130  # the shell's convention for a run stopped by Ctrl-C (SIGINT)
+
+def _warn(message: str) -> None:
+    print(f"mms-twin: warning: {message}", file=sys.stderr)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,7 +49,7 @@ class RunOutcome:
 
     summary: dict[str, Any]
     out_dir: Path
-    exit_code: int
+    exit_code: ExitCode
     trace: dict[str, np.ndarray]
 
 
@@ -71,11 +84,78 @@ def _bound_checks(scenario: Scenario, metrics: dict[str, float]) -> dict[str, di
         "max_abs_error": scenario.check.max_abs_error,
         "reversal_peak_error": scenario.check.max_reversal_peak_error,
     }
-    return {
-        key: {"value": metrics[key], "bound": bound, "ok": bool(metrics[key] <= bound)}
-        for key, bound in bounds.items()
-        if bound is not None
-    }
+    checks = {}
+    for key, bound in bounds.items():
+        if bound is None:
+            continue
+        value = metrics[key]
+        if value is None or not math.isfinite(value):
+            # a bound over no data (no reversal, an empty steady window) proves nothing: it fails
+            what = "no reversal of the reference" if key == "reversal_peak_error" else "no finite error samples"
+            checks[key] = {"value": None, "bound": bound, "ok": False, "reason": f"no data ({what})"}
+        else:
+            checks[key] = {"value": value, "bound": bound, "ok": bool(value <= bound)}
+    return checks
+
+
+class _GuardedSink:
+    """The run's Rerun sink, dropped at its first failure so the simulation goes on.
+
+    Each failure becomes one ``{"sink", "reason"}`` entry of ``errors`` and one warning line.
+    """
+
+    def __init__(self, factory: Callable[[], Any], *, file_name: str | None, live: str | None,
+                 warn: Callable[[str], None]) -> None:
+        self.errors: list[dict[str, str]] = []
+        self._warn = warn
+        self._name = " and ".join(n for n in (file_name, live) if n) or "recording"
+        self.file_ok = file_name is not None
+        self._sink: Any = None
+        self._stream_error: str | None = None
+        try:
+            self._sink = factory()
+        except Exception as exc:  # noqa: BLE001 - any sink failure must not stop the run
+            self._fail(exc, "at start")
+        self._note_stream("at start")
+
+    def _note_stream(self, when: str) -> None:
+        """Report a live stream given up by the sink (the file sink goes on), once."""
+        error = getattr(self._sink, "stream_error", None)
+        if error and error != self._stream_error:
+            self._stream_error = error
+            reason = " ".join(str(error).split())
+            self.errors.append({"sink": "live stream", "when": when, "reason": reason})
+            self._warn(f"live stream: {reason} ({when}); the run goes on without it")
+
+    def _fail(self, exc: BaseException, when: str) -> None:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        self.errors.append({"sink": self._name, "when": when, "reason": reason})
+        self._warn(f"{self._name}: {reason} ({when}); the simulation goes on without it")
+        self.file_ok = False
+        sink, self._sink = self._sink, None
+        if sink is not None:
+            try:
+                sink.abort()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def send_chunk(self, columns: Any, sim_time: float) -> None:
+        if self._sink is None:
+            return
+        try:
+            self._sink.send_chunk(columns)
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc, f"at t = {sim_time:.3f} s")
+
+    def close(self) -> None:
+        if self._sink is None:
+            return
+        try:
+            self._sink.close()
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc, "at close")
+            return
+        self._note_stream("at close")
 
 
 def run_scenario(
@@ -87,10 +167,51 @@ def run_scenario(
     check: bool = False,
     quiet: bool = False,
     command: str | None = None,
+    force: bool = False,
+    warn: Callable[[str], None] = _warn,
 ) -> RunOutcome:
-    """Run ``scenario`` and write its result files into ``out_dir`` (created if needed)."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    """Run ``scenario`` and write its result files into ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir : path-like
+        The run's folder. It must be new, empty, or (with ``force``) hold an earlier run, which
+        is then replaced as a whole (:func:`mms_twin.io.run_dir.claim_output_dir`).
+    force : bool, optional
+        Replace an earlier run in ``out_dir``.
+    warn : callable, optional
+        Receives the one-line message of a failing sink (default: stderr).
+
+    Raises
+    ------
+    mms_twin.io.run_dir.OutputDirError
+        Before the first tick, when ``out_dir`` cannot be used.
+    KeyboardInterrupt
+        Ctrl-C or SIGTERM before the loop started (nothing is written).
+    """
+    target = Path(out_dir)
+    with claim_output_dir(target, force=force) as staging:
+        outcome = _run_into(
+            scenario, staging=staging, target=target, spawn=spawn, connect_url=connect_url,
+            check=check, quiet=quiet, command=command, warn=warn,
+        )
+    return dataclasses.replace(outcome, out_dir=target)
+
+
+def _run_into(
+    scenario: Scenario,
+    *,
+    staging: Path,
+    target: Path,
+    spawn: bool,
+    connect_url: str | None,
+    check: bool,
+    quiet: bool,
+    command: str | None,
+    warn: Callable[[str], None],
+) -> RunOutcome:
+    """The run itself, writing into ``staging``; messages and the summary name ``target``."""
+    out_dir = staging
     plant_rng, controller_rng = seeds(scenario)
     plant = make_plant(scenario)
     design = design_model(scenario)
@@ -99,22 +220,27 @@ def run_scenario(
 
     sink = None
     if scenario.outputs.recording or spawn or connect_url:
-        from mms_twin.io.rerun_sink import RerunSink  # rerun import is slow: only when used
+        def make_sink() -> Any:
+            from mms_twin.io.rerun_sink import RerunSink  # rerun import is slow: only when used
 
-        sink = RerunSink(
-            recording_path=out_dir / "recording.rrd" if scenario.outputs.recording else None,
-            spawn=spawn,
-            connect_url=connect_url,
-            backlash_half_width=design.backlash_half_width,
-            model=_view_model(plant, scenario),
-            display_rate=scenario.outputs.display_rate,
-            recording_id=f"{scenario.name}-{scenario.controller}-seed{scenario.seed}",
-        )
+            return RerunSink(
+                recording_path=out_dir / "recording.rrd" if scenario.outputs.recording else None,
+                spawn=spawn,
+                connect_url=connect_url,
+                backlash_half_width=design.backlash_half_width,
+                model=_view_model(plant, scenario),
+                display_rate=scenario.outputs.display_rate,
+                recording_id=f"{scenario.name}-{scenario.controller}-seed{scenario.seed}",
+            )
+
+        live = f"live viewer {connect_url}" if connect_url else ("spawned viewer" if spawn else None)
+        sink = _GuardedSink(make_sink, file_name="recording.rrd" if scenario.outputs.recording else None,
+                            live=live, warn=warn)
     progress = Progress(scenario.duration, label=f"{scenario.name}:{scenario.controller}", quiet=quiet)
 
     def on_chunk(trace, start: int, stop: int) -> None:
         if sink is not None:
-            sink.send_chunk(trace.as_dict(start, stop))
+            sink.send_chunk(trace.as_dict(start, stop), stop * scenario.control_period)
         progress.update(stop * scenario.control_period)
 
     # live viewers want frequent chunks; a file only needs few
@@ -137,10 +263,15 @@ def run_scenario(
         control_period=scenario.control_period,
     )
     completed = result.termination is Termination.COMPLETED
-    envelope_ok = completed and metrics["envelope_violation_fraction"] == 0.0
+    violation = metrics["envelope_violation_fraction"]
+    envelope_ok = completed and violation == 0.0
     bound_checks = _bound_checks(scenario, metrics)
     checks_ok = envelope_ok and all(c["ok"] for c in bound_checks.values())
     sim_time = result.ticks * scenario.control_period
+    sink_errors = sink.errors if sink is not None else []
+    recording_ok = scenario.outputs.recording and sink is not None and sink.file_ok
+    if scenario.outputs.recording and not recording_ok:
+        (staging / "recording.rrd").unlink(missing_ok=True)  # never a recording that is not whole
     summary: dict[str, Any] = {
         "scenario_name": scenario.name,
         "controller": scenario.controller,
@@ -161,31 +292,42 @@ def run_scenario(
         "files": {
             "summary": "summary.json",
             "trace": "trace.parquet" if scenario.outputs.trace else None,
-            "recording": "recording.rrd" if scenario.outputs.recording else None,
+            "recording": "recording.rrd" if recording_ok else None,
         },
+        "sink_errors": sink_errors,
         # how to regenerate this run: the given command line, else re-run the resolved scenario
-        "command": command or f"mms-twin run {shlex.quote(str(out_dir / 'summary.json'))} "
-        f"--out {shlex.quote(str(out_dir))}",
+        "command": command or f"mms-twin run {shlex.quote(str(target / 'summary.json'))} "
+        f"--out {shlex.quote(str(target))} --force",
         "versions": versions(),
         "scenario": scenario.resolved(),
     }
+    summary = to_json_compatible(summary)  # in memory exactly what the file says (NaN -> None)
     if scenario.outputs.trace:
         write_results(out_dir, summary=summary, trace=trace)
     else:
         write_json(out_dir / "summary.json", summary)
 
     if result.termination is Termination.DIVERGED:
-        code = EXIT_DIVERGED
+        code = ExitCode.DIVERGED
     elif result.termination is Termination.INTERRUPTED:
-        code = EXIT_INTERRUPTED
+        code = interrupt_code(result.interrupt) if result.interrupt is not None else ExitCode.INTERRUPTED
     elif check and not checks_ok:
-        code = EXIT_ENVELOPE
+        code = ExitCode.CHECK_FAILED
+    elif sink_errors:
+        code = ExitCode.INVALID  # results complete, recording or live stream failed
     else:
-        code = EXIT_OK
-    return RunOutcome(summary=summary, out_dir=out_dir, exit_code=code, trace=trace)
+        code = ExitCode.OK
+    return RunOutcome(summary=summary, out_dir=target, exit_code=code, trace=trace)
 
 
 def default_out_dir(scenario: Scenario) -> Path:
-    """``runs/<scenario>-<controller>`` under the current directory (or $MMS_TWIN_RUNS)."""
+    """``runs/<scenario>-<controller>`` under the current directory (or $MMS_TWIN_RUNS).
+
+    The scenario's ``name`` is validated as a plain folder name (no path separators, no leading
+    dot), so the folder is always directly inside the root; checked here once more.
+    """
     root = Path(os.environ.get("MMS_TWIN_RUNS", "runs"))
-    return root / f"{scenario.name}-{scenario.controller}"
+    folder = root / f"{scenario.name}-{scenario.controller}"
+    if folder.parent != root or os.path.isabs(folder.name) or folder.name.startswith("."):
+        raise ValueError(f"scenario name {scenario.name!r} would leave the output root {root}")
+    return folder
