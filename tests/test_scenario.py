@@ -54,12 +54,12 @@ def test_an_unknown_key_in_a_controller_table_is_an_error():
     ("data", "message"),
     [
         ({"controller": "lqr"}, r"x.toml: controller: must be one of pid, .*got 'lqr'"),
-        ({"duration": -1.0}, r"x.toml: duration: Input should be greater than 0"),
+        ({"duration": -1.0}, r"x.toml: duration: must be > 0, got -1.0"),
         ({"control_period": 1.3e-3}, r"x.toml: control_period=0.0013 s must be a whole multiple of plant.geometry.physics_timestep"),
         ({"reference": {"kind": "square"}}, r"x.toml: reference: unknown kind"),
-        ({"envelope": {"rho0": 1e-3, "rho_inf": 2e-3}}, r"x.toml: envelope: envelope must have rho0 >= rho_inf > 0"),
-        ({"faults": [{"kind": "motor_loss", "start": 1.0, "motor": "motor9"}]}, r"x.toml: faults.0: faults\[\].motor must be one of"),
-        ({"plant": {"kind": "rig"}}, r"x.toml: plant.kind: Input should be 'twin' or 'lumped'"),
+        ({"envelope": {"rho0": 1e-3, "rho_inf": 2e-3}}, r"x.toml: envelope: must have rho0 >= rho_inf > 0"),
+        ({"faults": [{"kind": "motor_loss", "start": 1.0, "motor": "motor9"}]}, r"x.toml: faults\[0\].motor: must be one of"),
+        ({"plant": {"kind": "rig"}}, r"x.toml: plant.kind: must be one of 'twin', 'lumped', got the string 'rig'"),
     ],
 )
 def test_bad_values_name_the_field_and_the_rule(data, message):

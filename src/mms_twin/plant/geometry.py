@@ -29,6 +29,12 @@ def involute(angle: float | npt.NDArray[np.float64]) -> float | npt.NDArray[np.f
     return np.tan(angle) - angle
 
 
+MAX_TEETH = 400
+"""Most teeth on one gear: the model holds one convex collision mesh per tooth."""
+MAX_PROFILE_POINTS = 64
+"""Most involute points per flank of a collision tooth (collision cost grows with it)."""
+
+
 @dataclasses.dataclass(frozen=True, slots=True)
 class GearTrainSpec:
     """The four-pinion gear train, defaults = the default rig (``models/mms4.xml``).
@@ -36,9 +42,13 @@ class GearTrainSpec:
     Attributes
     ----------
     module : float
-        m, m (5 mm).
-    load_teeth, pinion_teeth : int
-        Tooth counts of the load gear (100) and of each pinion (20); gear ratio n = load/pinion.
+        Gear module (pitch diameter per tooth), m; the default rig's is 5 mm.
+    load_teeth : int
+        Tooth count of the load gear, a multiple of 4 (four pinions 90° apart), at most
+        400 (``MAX_TEETH``); gear ratio n = load_teeth / pinion_teeth.
+    pinion_teeth : int
+        Tooth count of each pinion, fewer than ``load_teeth`` and enough to avoid undercut at
+        the pressure angle.
     face_width : float
         Tooth face width, m.
     pressure_angle : float
@@ -51,8 +61,10 @@ class GearTrainSpec:
         load-referred J_i; 0.002 gives 0.05 as in the paper).
     load_inertia : float
         Load gear + load inertia about its axis, kg·m².
-    motor_damping, load_damping : float
-        Bearing viscous damping on each motor shaft (motor side) and on the load, N·m·s/rad.
+    motor_damping : float
+        Bearing viscous damping on each motor shaft, N·m·s/rad, motor side.
+    load_damping : float
+        Bearing viscous damping on the load shaft, N·m·s/rad, load side.
     physics_timestep : float
         MuJoCo timestep, s.
     contact_timeconst_factor : float
@@ -74,7 +86,8 @@ class GearTrainSpec:
         shape), spaced for equal chord sag; 24 keeps the sag near 1 µm (:meth:`flank_sag`),
         below the mesh deflection at rated torque, so the mesh is linear (measured: with 12
         points, ~5 µm sag, the static deflection has a ~6 µrad offset and T/delta varies 2x over
-        the torque range; with 24 it is proportional within ~7 %). Collision cost grows with it.
+        the torque range; with 24 it is proportional within ~7 %). Collision cost grows with it;
+        at most 64 (``MAX_PROFILE_POINTS``).
     """
 
     __pydantic_config__ = ConfigDict(extra="forbid")
@@ -119,8 +132,15 @@ class GearTrainSpec:
             raise ValueError(
                 f"geometry.pressure_angle must be in [14.5, 30] deg, got {self.pressure_angle}"
             )
-        if self.n_profile_points < 3:
-            raise ValueError(f"geometry.n_profile_points must be >= 3, got {self.n_profile_points}")
+        if not 3 <= self.n_profile_points <= MAX_PROFILE_POINTS:
+            raise ValueError(
+                f"geometry.n_profile_points must be in [3, {MAX_PROFILE_POINTS}], got {self.n_profile_points}"
+            )
+        for name in ("load_teeth", "pinion_teeth"):
+            value = getattr(self, name)
+            if not 1 <= value <= MAX_TEETH:
+                # bounds the model's size (one convex mesh per tooth) before anything else is judged
+                raise ValueError(f"geometry.{name} must be in [1, {MAX_TEETH}], got {value}")
         if len(self.contact_solimp) != 5 or not 0 < self.contact_solimp[0] <= self.contact_solimp[1] < 1:
             raise ValueError(
                 "geometry.contact_solimp must be 5 numbers with 0 < dmin <= dmax < 1, "

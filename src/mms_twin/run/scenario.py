@@ -9,15 +9,25 @@ to the code it configures. Unknown keys are errors everywhere. Errors come out a
 
 A ``summary.json`` written by ``mms-twin run`` holds the resolved scenario under ``"scenario"``;
 :func:`load_scenario` accepts such a file too, so any result can be re-run.
+
+Validation covers the whole input space (issue 11): every number must be finite; types are
+strict (``frequency = "0.125"`` is a string and refused, ``load_teeth = 100.0`` is not an
+integer); the sizes that drive memory and time are bounded (:data:`MAX_TICKS` control ticks,
+:data:`MAX_SUBSTEPS` physics steps per tick, and the geometry's own limits on teeth and profile
+points); ``name`` is a plain folder name. So every scenario that validates can run, and its
+resolved form round-trips through ``summary.json`` (strict JSON) unchanged.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import functools
 import json
 import math
+import re
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -35,6 +45,14 @@ from mms_twin.run.faults import FaultSpec
 from mms_twin.run.reference import ReferenceSpec
 
 _MODEL = ConfigDict(extra="forbid", frozen=True)
+
+MAX_TICKS = 1_000_000
+"""Most control ticks of one run (duration / control_period): the trace holds one row of ~70
+float64 columns per tick, so this bounds it near 0.6 GB (1000 s at the default 1 ms)."""
+MAX_SUBSTEPS = 100
+"""Most physics steps per control tick (control_period / physics_timestep)."""
+NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.+=-]{0,99}$"
+"""A scenario name: it names the output folder, so no path separators, no leading dot."""
 
 
 class ScenarioError(ValueError):
@@ -140,10 +158,14 @@ class Scenario(BaseModel):
     """A whole run: plant, sensors, disturbances, reference, controller, envelope, faults."""
 
     model_config = _MODEL
-    name: str = Field(description="scenario name (default: the file's stem); names the output folder")
+    name: str = Field(pattern=NAME_PATTERN, description="scenario name; names the output folder "
+                      "runs/NAME-CONTROLLER, so letters, digits and _ . + = - only, not starting with "
+                      "'.'")
     description: str = Field("", description="one line saying what the scenario shows")
-    duration: float = Field(10.0, gt=0, description="simulated time, s")
-    control_period: float = Field(1.0e-3, gt=0, description="s")
+    duration: float = Field(10.0, gt=0, description="simulated time, s; at least two and at most "
+                            "1,000,000 control periods (1000 s at the default 1 ms)")
+    control_period: float = Field(1.0e-3, gt=0, description="s; a whole multiple, 1 to 100, of "
+                                  "plant.geometry.physics_timestep")
     seed: int = Field(0, ge=0, description="master seed: sensor noise, disturbance phases and "
                       "reservoirs all derive from it")
     controller: str = Field("proposed", description="controller that runs: pid, dsc-fof, dsc-chd, "
@@ -175,11 +197,11 @@ class Scenario(BaseModel):
                     f"unknown controller table {name!r}; expected one of {', '.join(CONTROLLER_NAMES)}"
                 )
             try:
-                pydantic.TypeAdapter(params_type(name)).validate_python(table)
+                pydantic.TypeAdapter(params_type(name)).validate_json(json.dumps(table), strict=True)
             except pydantic.ValidationError as err:
                 first = err.errors()[0]
-                loc = ".".join(str(p) for p in (name, *first["loc"]))
-                raise ValueError(f"{loc}: {_friendly(first)}") from None
+                field, msg = _locate([name, *first["loc"]], _friendly(first, (f"controllers.{name}", *first["loc"])))
+                raise ValueError(f"{field}: {msg}") from None
         return tables
 
     @pydantic.model_validator(mode="after")
@@ -191,9 +213,19 @@ class Scenario(BaseModel):
                 f"control_period={self.control_period} s must be a whole multiple of "
                 f"plant.geometry.physics_timestep={dt} s"
             )
+        if round(ratio) > MAX_SUBSTEPS:
+            raise ValueError(
+                f"control_period={self.control_period} s must be at most {MAX_SUBSTEPS} physics "
+                f"steps of plant.geometry.physics_timestep={dt} s, got {round(ratio)}"
+            )
         ticks = self.duration / self.control_period
         if ticks < 2:
             raise ValueError(f"duration={self.duration} s must cover at least two control periods")
+        if ticks > MAX_TICKS:
+            raise ValueError(
+                f"duration={self.duration} s must be at most {MAX_TICKS:,} control periods "
+                f"({MAX_TICKS * self.control_period:g} s at control_period={self.control_period} s)"
+            )
         return self
 
     # --- derived -----------------------------------------------------------------------------
@@ -223,64 +255,221 @@ class Scenario(BaseModel):
 
 
 def _clean(msg: str) -> str:
-    return msg.removeprefix("Value error, ")
+    return msg.removeprefix("Value error, ").removeprefix("Assertion failed, ")
 
 
-def _friendly(error: Mapping[str, Any]) -> str:
-    """pydantic's message for one error, in the words of a scenario file."""
-    msg = _clean(error["msg"])
-    if error["type"] in {"extra_forbidden", "unexpected_keyword_argument"}:
-        return "unknown key (check its spelling against docs/scenarios.md)"
-    if error["type"] == "missing":
+_TYPE_WORDS = {
+    "float_type": "a number", "float_parsing": "a number", "int_type": "an integer",
+    "int_parsing": "an integer", "int_from_float": "an integer", "bool_type": "true or false",
+    "bool_parsing": "true or false", "string_type": "a string", "tuple_type": "an array",
+    "list_type": "an array", "dict_type": "a table", "model_type": "a table",
+    "dataclass_type": "a table", "model_attributes_type": "a table",
+    "dataclass_exact_type": "a table",
+}
+_BOUND_WORDS = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<", "less_than_equal": "<="}
+
+
+def _shown(value: Any) -> str:
+    if isinstance(value, str):
+        return f"the string {value!r}"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, dict):
+        return "a table"
+    if isinstance(value, (list, tuple)):
+        return f"an array of {len(value)}"
+    return repr(value)
+
+
+def _friendly(error: Mapping[str, Any], loc: tuple[Any, ...] = ()) -> str:
+    """pydantic's error for one field, in the words of a scenario file (no pydantic wording)."""
+    kind, ctx = error["type"], error.get("ctx") or {}
+    value = error.get("input")
+    if kind in {"extra_forbidden", "unexpected_keyword_argument"}:
+        hint = _did_you_mean([str(p) for p in (loc or error["loc"])])
+        return f"unknown key{hint} (every key: mms-twin validate --reference)"
+    if kind in {"missing", "missing_keyword_argument", "missing_argument"}:
+        if error["loc"] and isinstance(error["loc"][-1], int):
+            return f"too few values (item [{error['loc'][-1]}] is missing)"
         return "required key is missing"
-    if error["type"] == "union_tag_invalid":
-        return f"unknown kind; {msg}"
-    return msg
+    if kind == "union_tag_invalid":
+        tags = ", ".join(t.strip(" '") for t in str(ctx.get("expected_tags", "")).split(","))
+        return f"unknown kind {ctx.get('tag')!r}; expected one of {tags}"
+    if kind == "union_tag_not_found":
+        return "needs a kind (every kind: mms-twin validate --reference)"
+    if kind in _TYPE_WORDS:
+        return f"expected {_TYPE_WORDS[kind]}, got {_shown(value)}"
+    if kind in _BOUND_WORDS:
+        bound = next(iter(ctx.values())) if ctx else "?"
+        bound = f"{bound:g}" if isinstance(bound, (int, float)) else bound
+        return f"must be {_BOUND_WORDS[kind]} {bound}, got {_shown(value)}"
+    if kind == "literal_error":
+        return f"must be one of {ctx.get('expected', '?').replace(' or ', ', ')}, got {_shown(value)}"
+    if kind == "string_pattern_mismatch":
+        return (f"must be a plain name (letters, digits and _ . + = -, not starting with '.'), "
+                f"got {_shown(value)}")
+    if kind in {"too_short", "too_long"}:
+        return f"expected {ctx.get('min_length', ctx.get('max_length', '?'))} values, got {_shown(value)}"
+    if kind == "finite_number":
+        return f"must be a finite number, got {_shown(value)}"
+    return _clean(error["msg"])
+
+
+@functools.lru_cache(maxsize=1)
+def _known_keys() -> tuple[str, ...]:
+    """Every dotted key of the schema (the rows of ``mms-twin validate --reference``)."""
+    from mms_twin.run.schema_doc import all_keys
+
+    return tuple(all_keys())
+
+
+def _did_you_mean(loc: list[str]) -> str:
+    """``; did you mean plant.geometry.load_inertia?`` for an unknown key, or ``''``."""
+    parts = [p for p in loc if p not in _UNION_TAGS and not p.isdigit()]
+    if not parts:
+        return ""
+    wrong = ".".join(parts)
+    leaf = parts[-1]
+    keys = [k.replace("faults[].", "faults.") for k in _known_keys()]
+    # the same name elsewhere (a key put in the wrong table), nearest table first
+    same_leaf = [k for k in keys if k.split(".")[-1] == leaf and k != wrong]
+    if same_leaf:
+        same_leaf.sort(key=lambda k: -len(_common_prefix(k.split("."), parts)))
+        return f"; did you mean {same_leaf[0]}?"
+    # a near spelling among the keys of the same table
+    prefix = ".".join(parts[:-1])
+    siblings = [k.split(".")[-1] for k in keys if k.rsplit(".", 1)[0] == prefix] if prefix else \
+        [k for k in keys if "." not in k] + sorted({k.split(".")[0] for k in keys})
+    close = difflib.get_close_matches(leaf, siblings, n=1, cutoff=0.7)
+    return f"; did you mean {f'{prefix}.' if prefix else ''}{close[0]}?" if close else ""
+
+
+def _common_prefix(a: list[str], b: list[str]) -> list[str]:
+    out = []
+    for x, y in zip(a, b):
+        if x != y:
+            break
+        out.append(x)
+    return out
 
 
 _UNION_TAGS = {"sine", "multisine", "scurve", "ramp_hold", "load_torque", "motor_loss", "motor_gain", "encoder_freeze"}
+_OWN_PATH = re.compile(r"^([A-Za-z_][\w]*(?:\[\])?(?:\.[A-Za-z_]\w*)*) (must\b.*|is\b.*)$", re.S)
+
+
+def _dotted(loc: list[Any]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) or str(part).isdigit() else (f".{part}" if out else str(part))
+    return out
+
+
+def _locate(loc: list[Any], msg: str) -> tuple[str, str]:
+    """(field, message) with the field named once: a spec's own message ("chd.epsilon must be >
+    0") carries the key below the location pydantic gives (the spec's table), so the two are
+    joined rather than repeated ("controllers.proposed.chd.epsilon: must be > 0")."""
+    loc = [p for p in loc if str(p) not in _UNION_TAGS]
+    if msg.startswith("too few values (item [") and loc and isinstance(loc[-1], int):
+        loc = loc[:-1]
+    field = _dotted(loc)
+    names = [str(p) for p in loc if not (isinstance(p, int) or str(p).isdigit())]
+    m = _OWN_PATH.match(msg)
+    if m and names:
+        own = m.group(1).replace("[]", "").split(".")
+        if own[0] == names[-1]:
+            rest = ".".join(own[1:])
+            return (f"{field}.{rest}" if rest else field), m.group(2)
+    if names and msg.startswith(f"{names[-1]} "):
+        return field, msg[len(names[-1]) + 1:]
+    return field, msg
 
 
 def _format_error(err: pydantic.ValidationError) -> tuple[str, str]:
     first = err.errors()[0]
-    # pydantic puts the union tag into the location (reference.sine.amplitude): drop it
-    loc = [str(p) for p in first["loc"] if str(p) not in _UNION_TAGS]
-    msg = _friendly(first)
-    field = ".".join(loc)
-    if ": " in msg and msg.split(": ", 1)[0].count(".") >= 1 and field == "controllers":
-        field, msg = msg.split(": ", 1)  # nested controller table errors carry their own path
-        field = f"controllers.{field}"
-    return field, msg
+    loc = list(first["loc"])
+    msg = _friendly(first, tuple(loc))
+    if loc == ["controllers"] and ": " in msg:
+        inner, msg = msg.split(": ", 1)  # nested controller table errors carry their own path
+        return f"controllers.{inner}", msg
+    return _locate(loc, msg)
+
+
+def _non_finite(data: Any, path: list[Any]) -> Iterator[tuple[list[Any], Any]]:
+    """(path, value) of every number that is not finite and every value JSON cannot hold."""
+    if isinstance(data, Mapping):
+        for key, value in data.items():
+            yield from _non_finite(value, [*path, key])
+    elif isinstance(data, (list, tuple)):
+        for i, value in enumerate(data):
+            yield from _non_finite(value, [*path, i])
+    elif isinstance(data, float):
+        if not math.isfinite(data):
+            yield path, data
+    elif not (data is None or isinstance(data, (str, int))):
+        yield path, data
 
 
 def parse_scenario(data: Mapping[str, Any], *, source: str = "<scenario>") -> Scenario:
-    """Validate a mapping (parsed TOML or a summary's ``scenario``) into a :class:`Scenario`."""
+    """Validate a mapping (parsed TOML or a summary's ``scenario``) into a :class:`Scenario`.
+
+    Strict: numbers must be finite, strings are never read as numbers, values TOML has but JSON
+    has not (dates) are refused, so what validates round-trips through ``summary.json``.
+
+    Raises
+    ------
+    ScenarioError
+        One line naming ``source``, the field and what was expected.
+    """
+    if not isinstance(data, Mapping):
+        raise ScenarioError(source, "", f"expected a table of scenario keys, got {_shown(data)}")
+    for path, value in _non_finite(data, []):
+        field = _dotted(path)
+        if isinstance(value, float):
+            raise ScenarioError(source, field, f"must be a finite number, got {value}")
+        raise ScenarioError(source, field, f"unsupported value {value!r} ({type(value).__name__}); "
+                            "expected a number, string, boolean, array or table")
     try:
-        return Scenario.model_validate(dict(data))
+        return Scenario.model_validate_json(json.dumps(dict(data)), strict=True)
     except pydantic.ValidationError as err:
         field, msg = _format_error(err)
         raise ScenarioError(source, field, msg) from None
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read a scenario TOML file (or a ``summary.json`` holding a resolved scenario)."""
+    """Read a scenario TOML file (or a ``summary.json`` holding a resolved scenario).
+
+    Raises
+    ------
+    ScenarioError
+        For a missing file, a folder, a file that is not UTF-8 text, invalid TOML/JSON, or an
+        invalid scenario; one line naming the file and the field.
+    """
     path = Path(path)
     source = str(path)
+    if path.is_dir():
+        raise ScenarioError(source, "", "is a folder, expected a scenario .toml or a summary.json")
     if not path.is_file():
         raise ScenarioError(source, "", "no such file (expected a scenario .toml or a summary.json)")
-    text = path.read_text(encoding="utf-8")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ScenarioError(source, "", "not a text file (UTF-8); expected a scenario .toml or a summary.json") from None
+    except OSError as err:
+        raise ScenarioError(source, "", f"cannot read it ({err.strerror})") from None
     if path.suffix == ".json":
         try:
             data = json.loads(text)
-        except json.JSONDecodeError as err:
+        except (json.JSONDecodeError, RecursionError) as err:
             raise ScenarioError(source, "", f"not valid JSON ({err})") from None
-        if "scenario" not in data:
+        if not isinstance(data, dict) or "scenario" not in data:
             raise ScenarioError(source, "scenario", "a summary.json must hold the resolved scenario")
         data = data["scenario"]
+        if not isinstance(data, dict):
+            raise ScenarioError(source, "scenario", f"expected a table (the resolved scenario), got {_shown(data)}")
     else:
         try:
             data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as err:
+        except (tomllib.TOMLDecodeError, RecursionError) as err:
             raise ScenarioError(source, "", f"not valid TOML ({err})") from None
         data.setdefault("name", path.stem)
     return parse_scenario(data, source=source)

@@ -96,6 +96,25 @@ def _fields(cls: type) -> Iterator[tuple[str, Any, Any, str]]:
             yield f.name, hints[f.name], default, docs.get(f.name, "")
 
 
+_ROLE = re.compile(r":(?:class|func|meth|data|attr|mod|math|obj):`~?([^`]+)`")
+
+
+def _markdown(text: str) -> str:
+    """Docstring text as Markdown: Sphinx roles and ``literals`` become `code` spans."""
+    text = _ROLE.sub(lambda m: f"`{m.group(1).split('.')[-1]}`", text)
+    return text.replace("``", "`")
+
+
+def _allowed(annotation: Any) -> tuple[Any, ...]:
+    """The values a ``Literal`` (or an optional ``Literal``) annotation allows, else ()."""
+    if typing.get_origin(annotation) is typing.Literal:
+        return typing.get_args(annotation)
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    if len(args) == 1 and typing.get_origin(args[0]) is typing.Literal:
+        return typing.get_args(args[0])
+    return ()
+
+
 def _format_default(value: Any) -> str:
     if value is PydanticUndefined:
         return "required"
@@ -116,8 +135,33 @@ def rows(cls: type, prefix: str = "") -> Iterator[tuple[str, str, str]]:
         key = f"{prefix}{name}"
         if _is_spec(ann):
             yield from rows(ann, key + ".")
-        else:
-            yield key, _format_default(default), text.replace("|", "\\|")
+            continue
+        text = _markdown(text).strip()
+        allowed = _allowed(ann)
+        if allowed:
+            values = ", ".join(f'`"{a}"`' for a in allowed)
+            text = (text.rstrip(".") + ". " if text else "") + (f"One of {values}." if len(allowed) > 1 else f"The only value: {values}.")
+        shown = "the file's stem" if key == "name" else _format_default(default)
+        yield key, shown, text.replace("|", "\\|")
+
+
+def all_keys() -> Iterator[str]:
+    """Every dotted key a scenario may hold (``faults[].start``, ``controllers.pid.kp``), for
+    the "did you mean" of an unknown key."""
+    from mms_twin.control.registry import CONTROLLER_NAMES, params_type
+    from mms_twin.run.faults import FaultSpec
+    from mms_twin.run.reference import ReferenceSpec
+    from mms_twin.run.scenario import Scenario
+
+    for key, _, _ in rows(Scenario):
+        if key.split(".")[0] not in {"reference", "faults", "controllers"}:
+            yield key
+    for cls in typing.get_args(ReferenceSpec):
+        yield from (k for k, _, _ in rows(cls, "reference."))
+    for cls in typing.get_args(FaultSpec):
+        yield from (k for k, _, _ in rows(cls, "faults[]."))
+    for name in CONTROLLER_NAMES:
+        yield from (k for k, _, _ in rows(params_type(name), f"controllers.{name}."))
 
 
 def _table(entries: Iterator[tuple[str, str, str]]) -> list[str]:
@@ -150,13 +194,13 @@ def scenario_reference() -> str:
     lines += ["", "## `[reference]`: one of these kinds", ""]
     for cls in typing.get_args(ReferenceSpec):
         lines += [f"### `kind = \"{cls.kind if isinstance(cls.kind, str) else cls.__dataclass_fields__['kind'].default}\"`", ""]
-        lines += [(inspect.getdoc(cls) or "").split("\n\n")[0].replace("\n", " "), ""]
+        lines += [_markdown((inspect.getdoc(cls) or "").split("\n\n")[0].replace("\n", " ")), ""]
         lines += _table(r for r in rows(cls, "reference.") if r[0] != "reference.kind")
         lines.append("")
     lines += ["## `[[faults]]`: a list of events, each one of these kinds", ""]
     for cls in typing.get_args(FaultSpec):
         kind = typing.get_args(typing.get_type_hints(cls)["kind"])[0]
-        lines += [f"### `kind = \"{kind}\"`", "", (inspect.getdoc(cls) or "").split("\n\n")[0].replace("\n", " "), ""]
+        lines += [f"### `kind = \"{kind}\"`", "", _markdown((inspect.getdoc(cls) or "").split("\n\n")[0].replace("\n", " ")), ""]
         lines += _table(r for r in rows(cls, "faults[].") if r[0] != "faults[].kind")
         lines.append("")
     lines += [
