@@ -55,7 +55,7 @@ def test_an_unknown_key_in_a_controller_table_is_an_error():
     [
         ({"controller": "lqr"}, r"x.toml: controller: must be one of pid, .*got 'lqr'"),
         ({"duration": -1.0}, r"x.toml: duration: must be > 0, got -1.0"),
-        ({"control_period": 1.3e-3}, r"x.toml: control_period=0.0013 s must be a whole multiple of plant.geometry.physics_timestep"),
+        ({"control_period": 1.3e-3}, r"x.toml: control_period: must be a whole multiple of plant.geometry.physics_timestep=0.0005 s, got 0.0013"),
         ({"reference": {"kind": "square"}}, r"x.toml: reference: unknown kind"),
         ({"envelope": {"rho0": 1e-3, "rho_inf": 2e-3}}, r"x.toml: envelope: must have rho0 >= rho_inf > 0"),
         ({"faults": [{"kind": "motor_loss", "start": 1.0, "motor": "motor9"}]}, r"x.toml: faults\[0\].motor: must be one of"),

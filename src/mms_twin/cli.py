@@ -14,6 +14,7 @@ import argparse
 import math
 import os
 import shlex
+import signal
 import sys
 import traceback
 from collections.abc import Sequence
@@ -302,8 +303,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; the only place exceptions become exit codes (docs/contracts.md)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
+    previous = terminate_on_sigterm()
     try:
-        terminate_on_sigterm()
         args = build_parser().parse_args(argv)  # usage errors: argparse's SystemExit(2)
         return int(args.func(args, argv))
     except KeyboardInterrupt as exc:
@@ -314,6 +315,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return code
     except Exception as exc:  # noqa: BLE001 - the top-level handler
         return _handle(exc, debug=debug)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def _handle(exc: Exception, *, debug: bool) -> ExitCode:

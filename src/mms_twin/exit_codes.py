@@ -74,9 +74,13 @@ def _raise_terminated(signum: int, frame: Any) -> None:
     raise Terminated()
 
 
-def terminate_on_sigterm() -> None:
-    """Make SIGTERM raise :class:`Terminated` in the main thread (no-op elsewhere)."""
+def terminate_on_sigterm() -> Any:
+    """Make SIGTERM raise :class:`Terminated` in the main thread (no-op elsewhere).
+
+    Returns the previous handler, for ``signal.signal(signal.SIGTERM, previous)`` afterwards
+    (``None`` when nothing was changed).
+    """
     try:
-        signal.signal(signal.SIGTERM, _raise_terminated)
+        return signal.signal(signal.SIGTERM, _raise_terminated)
     except ValueError:  # not the main thread: leave the default handler
-        pass
+        return None

@@ -66,7 +66,7 @@ def _lock(lock_path: Path, target: Path, option: str) -> Iterator[None]:
                 pid = int(lock_path.read_text().strip() or "0")
             except (OSError, ValueError):
                 pid = 0
-            if pid and pid != os.getpid() and _pid_alive(pid):
+            if pid and _pid_alive(pid):  # our own pid too: a second claim in this process
                 raise OutputDirError(
                     f"{option}: {target}: another run (pid {pid}) is writing to this folder; wait "
                     f"for it or choose another {option}"

@@ -206,25 +206,27 @@ class Scenario(BaseModel):
 
     @pydantic.model_validator(mode="after")
     def _timing(self) -> Scenario:
+        # "key: rule" messages: _format_error puts the key where pydantic gives none
         dt = self.plant.geometry.physics_timestep
         ratio = self.control_period / dt
         if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
             raise ValueError(
-                f"control_period={self.control_period} s must be a whole multiple of "
-                f"plant.geometry.physics_timestep={dt} s"
+                f"control_period: must be a whole multiple of plant.geometry.physics_timestep="
+                f"{dt} s, got {self.control_period}"
             )
         if round(ratio) > MAX_SUBSTEPS:
             raise ValueError(
-                f"control_period={self.control_period} s must be at most {MAX_SUBSTEPS} physics "
-                f"steps of plant.geometry.physics_timestep={dt} s, got {round(ratio)}"
+                f"control_period: must be at most {MAX_SUBSTEPS} physics steps of "
+                f"plant.geometry.physics_timestep={dt} s, got {self.control_period} ({round(ratio)} steps)"
             )
         ticks = self.duration / self.control_period
         if ticks < 2:
-            raise ValueError(f"duration={self.duration} s must cover at least two control periods")
+            raise ValueError(f"duration: must cover at least two control periods, got {self.duration}")
         if ticks > MAX_TICKS:
             raise ValueError(
-                f"duration={self.duration} s must be at most {MAX_TICKS:,} control periods "
-                f"({MAX_TICKS * self.control_period:g} s at control_period={self.control_period} s)"
+                f"duration: must be at most {MAX_TICKS:,} control periods "
+                f"({MAX_TICKS * self.control_period:g} s at control_period={self.control_period} s), "
+                f"got {self.duration}"
             )
         return self
 
@@ -384,10 +386,16 @@ def _locate(loc: list[Any], msg: str) -> tuple[str, str]:
     return field, msg
 
 
+_KEYED = re.compile(r"^([A-Za-z_][\w.]*): (.*)$", re.S)
+
+
 def _format_error(err: pydantic.ValidationError) -> tuple[str, str]:
     first = err.errors()[0]
     loc = list(first["loc"])
     msg = _friendly(first, tuple(loc))
+    keyed = _KEYED.match(msg)
+    if not loc and keyed:  # a whole-scenario rule names its key itself ("duration: must ...")
+        return keyed.group(1), keyed.group(2)
     if loc == ["controllers"] and ": " in msg:
         inner, msg = msg.split(": ", 1)  # nested controller table errors carry their own path
         return f"controllers.{inner}", msg
