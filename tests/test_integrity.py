@@ -488,28 +488,31 @@ def test_sigterm_in_the_loop_is_143_and_keeps_partial_results_like_sigint(tmp_pa
 
 
 def test_sigterm_to_the_console_script_gives_143_and_the_partial_files(tmp_path):
-    path = write_scenario(tmp_path, duration=60.0)
+    path = write_scenario(tmp_path, duration=300.0, recording=True)
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "mms_twin.cli", "run", str(path), "--out", str(out)],
+    proc = subprocess.Popen([sys.executable, "-m", "mms_twin.cli", "run", str(path), "--out", str(out), "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=tmp_path)
     try:
-        # the progress bar shows the loop is ticking (it prints simulated seconds)
+        # the recording sink is made right before the first tick: once its partial file shows,
+        # the loop is running
         deadline = time.monotonic() + 240
-        seen = ""
         while time.monotonic() < deadline and proc.poll() is None:
-            seen += os.read(proc.stderr.fileno(), 4096).decode(errors="replace")
-            if " s" in seen and "/" in seen:
+            if list(tmp_path.glob(".out.*.partial/.recording.rrd.partial")):
                 break
+            time.sleep(0.05)
+        time.sleep(0.5)
         proc.send_signal(signal.SIGTERM)
         _, stderr = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 143, seen + stderr
+    assert proc.returncode == 143, stderr
     s = summary(out)
     assert s["termination"] == "interrupted" and "SIGTERM" in s["message"]
-    assert 0 < s["sim_time_s"] < 60
-    assert "Traceback" not in seen + stderr
+    assert 0 < s["sim_time_s"] < 300
+    assert "Traceback" not in stderr
+    assert (out / "recording.rrd").is_file(), "the partial recording is kept, under its real name"
+    assert hidden_leftovers(out) == [] and hidden_leftovers(tmp_path) == []
 
 
 def test_every_exit_path_is_driven():

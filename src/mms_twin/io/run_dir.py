@@ -144,7 +144,7 @@ def claim_output_dir(target: str | os.PathLike[str], *, force: bool = False,
         parent is not writable. At the end: the staging folder could not be moved into place
         (the error names where the results are kept).
     """
-    target = Path(target)
+    target = Path(os.path.abspath(target))  # "." and "runs/.." get a real name and parent
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:

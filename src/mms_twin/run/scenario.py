@@ -222,6 +222,7 @@ class Scenario(BaseModel):
         ticks = self.duration / self.control_period
         if ticks < 2:
             raise ValueError(f"duration: must cover at least two control periods, got {self.duration}")
+        self._check_learning_rates()
         if ticks > MAX_TICKS:
             raise ValueError(
                 f"duration: must be at most {MAX_TICKS:,} control periods "
@@ -229,6 +230,26 @@ class Scenario(BaseModel):
                 f"got {self.duration}"
             )
         return self
+
+    def _check_learning_rates(self) -> None:
+        """The discrete σ-law of every WESN (enabled or not) of the running controller needs
+        Γ·σ·T < 1 (docs/method.md §3), a rule between its table and ``control_period``."""
+        from mms_twin.control.wesn import WESNParams
+
+        def walk(obj: Any, path: str) -> Iterator[tuple[str, WESNParams]]:
+            if isinstance(obj, WESNParams):
+                yield path, obj
+            elif dataclasses.is_dataclass(obj):
+                for f in dataclasses.fields(obj):
+                    yield from walk(getattr(obj, f.name), f"{path}.{f.name}")
+
+        for path, wesn in walk(self.controller_params(), f"controllers.{self.controller}"):
+            product = wesn.learning_rate * wesn.sigma * self.control_period
+            if not product < 1:  # checked by the network even when disabled
+                raise ValueError(
+                    f"{path}.learning_rate: must keep learning_rate*sigma*control_period < 1 (the "
+                    f"discrete σ-law), got {wesn.learning_rate} (product {product:g})"
+                )
 
     # --- derived -----------------------------------------------------------------------------
 
@@ -242,9 +263,18 @@ class Scenario(BaseModel):
         name = name or self.controller
         return pydantic.TypeAdapter(params_type(name)).validate_python(self.controllers.get(name, {}))
 
-    def with_controller(self, name: str) -> Scenario:
-        """The same scenario run by another controller (its table in ``controllers`` applies)."""
-        return self.model_copy(update={"controller": self._known_controller(name)})
+    def with_controller(self, name: str, *, source: str = "--controller") -> Scenario:
+        """The same scenario run by another controller (its table in ``controllers`` applies),
+        validated again: the rules that tie a controller's parameters to the control period
+        apply to it too.
+
+        Raises
+        ------
+        ScenarioError
+            Naming ``source`` (default ``--controller``).
+        """
+        self._known_controller(name)
+        return parse_scenario({**self.model_dump(mode="json"), "controller": name}, source=source)
 
     def resolved(self) -> dict[str, Any]:
         """Every value the run uses, defaults filled in (JSON-ready); written to summary.json."""
