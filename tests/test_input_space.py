@@ -170,6 +170,8 @@ def test_validate_accepts_exactly_what_run_runs(example):
             m = _LINE.match(lines[0])
             assert m and m.group("source") == str(path), lines[0]
             field = m.group("field")
+            for leak in ("Input should", "Input tag", "validation error", "pydantic", "after validation"):
+                assert leak not in lines[0], lines[0]
             assert _head(field) == str(changed[0]) or _head(field) in CROSS_FIELD, (changed, lines[0])
             run_code, _, run_stderr = _cli("run", path, "--out", Path(tmp) / "out", "--quiet")
             assert (run_code, run_stderr) == (2, stderr), "run refuses it with the same line"

@@ -272,6 +272,9 @@ class RerunSink:
             raise ValueError(f"rerun.backlash_half_width must be >= 0, got {backlash_half_width}")
         if not display_rate > 0:
             raise ValueError(f"rerun.display_rate must be > 0, got {display_rate}")
+        # The SDK's own log lines (multi-line gRPC errors on stderr) stay quiet unless asked for
+        # with RUST_LOG: a failing sink is reported once, in one line, by whoever runs it.
+        os.environ.setdefault("RUST_LOG", "off")
         import rerun as rr
 
         self._rr = rr

@@ -125,7 +125,8 @@ class _GuardedSink:
             self._stream_error = error
             reason = " ".join(str(error).split())
             self.errors.append({"sink": "live stream", "when": when, "reason": reason})
-            self._warn(f"live stream: {reason} ({when}); the run goes on without it")
+            then = "the run goes on without it" if when == "at start" else "the results are complete"
+            self._warn(f"live stream: {reason} ({when}); {then}")
 
     def _fail(self, exc: BaseException, when: str) -> None:
         reason = " ".join(str(exc).split()) or type(exc).__name__

@@ -302,6 +302,8 @@ _BOUND_WORDS = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<
 
 
 def _shown(value: Any) -> str:
+    if value is None:
+        return "null"
     if isinstance(value, str):
         return f"the string {value!r}"
     if isinstance(value, bool):
