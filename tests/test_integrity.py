@@ -613,3 +613,46 @@ def test_soak_short_form_memory_flat_weights_bounded_no_sample_lost():
         assert 0 < value <= report.wesn_norm_bound[key] < math.inf, key
     assert len(report.rss_samples) == 4
     assert report.memory_flat, report.summary()
+
+
+def test_a_viewer_that_goes_away_mid_run_costs_the_file_nothing(tmp_path):
+    from mms_twin.io.rerun_sink import RerunSink
+    from mms_twin.io.trace import standard_columns
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = subprocess.Popen(
+        [sys.executable, "-c", "import rerun as rr, time; r = rr.RecordingStream('viewer'); "
+         f"print(r.serve_grpc(grpc_port={port}), flush=True); time.sleep(600)"],
+        stdout=subprocess.PIPE, text=True, env=ENV,
+    )
+    try:
+        url = server.stdout.readline().strip()
+        sink = RerunSink(recording_path=tmp_path / "recording.rrd", connect_url=url, backlash_half_width=1e-3)
+        assert sink.stream_error is None, "reachable at start"
+
+        def chunk(k: int) -> dict:
+            n = 200
+            cols = {name: np.zeros(n) for name in standard_columns([])}
+            cols["time"] = (np.arange(n) + k * n) * 1e-3
+            return cols
+
+        sink.send_chunk(chunk(0))
+        time.sleep(0.3)
+    finally:
+        server.kill()
+        server.wait()
+    for k in range(1, 6):
+        sink.send_chunk(chunk(k))  # never raises: the viewer's loss shows at close
+    path = sink.close()
+    assert sink.stream_error and "127.0.0.1" in sink.stream_error
+    # the file holds every tick sent, before and after the viewer went away
+    proc = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(path)],
+                          capture_output=True, text=True, env=ENV, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    from rerun.chunk import RrdReader
+
+    rows = sum(chunk.to_record_batch().num_rows for chunk in RrdReader(str(path)).store().stream()
+               if chunk.entity_path == "/error" and not chunk.is_static)
+    assert rows == 1200
