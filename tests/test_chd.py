@@ -106,7 +106,7 @@ def test_kernel_zero_error_stays_at_rest():
     [
         ("epsilon", 0.0, "chd.epsilon must be > 0, got 0.0"),
         ("p", 1.0, "chd.p must be in (0, 1), got 1.0"),
-        ("n_substeps", 0, "chd.n_substeps must be >= 1, got 0"),
+        ("n_substeps", 0, "chd.n_substeps must be in [1, 1000], got 0"),
     ],
 )
 def test_invalid_parameters_are_rejected(field, value, message):

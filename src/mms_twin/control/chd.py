@@ -69,7 +69,7 @@ class CHDParams:
     p : float
         Position exponent, 0 < p < 1; the velocity exponent is q = 2p/(1+p).
     n_substeps : int
-        Semi-implicit Euler sub-steps per control period, >= 1.
+        Semi-implicit Euler sub-steps per control period, 1 to 1000.
     """
 
     __pydantic_config__ = ConfigDict(extra="forbid")
@@ -89,8 +89,8 @@ class CHDParams:
                 raise ValueError(f"chd.{name} must be > 0, got {value}")
         if not 0 < self.p < 1:
             raise ValueError(f"chd.p must be in (0, 1), got {self.p}")
-        if not self.n_substeps >= 1:
-            raise ValueError(f"chd.n_substeps must be >= 1, got {self.n_substeps}")
+        if not 1 <= self.n_substeps <= 1000:  # each substep is work in every tick
+            raise ValueError(f"chd.n_substeps must be in [1, 1000], got {self.n_substeps}")
 
     @property
     def q(self) -> float:

@@ -57,7 +57,7 @@ class WESNParams:
     enabled : bool
         False: the network outputs 0 and never learns (the controller runs without it).
     n_reservoir : int
-        N, number of reservoir neurons, >= 1.
+        N, number of reservoir neurons, 1 to 1000.
     spectral_radius : float
         ρ(W) after rescaling, 0 < ρ < 1 (echo-state property).
     input_weight : float
@@ -91,8 +91,8 @@ class WESNParams:
     sigma: float = 0.01
 
     def __post_init__(self) -> None:
-        if not self.n_reservoir >= 1:
-            raise ValueError(f"wesn.n_reservoir must be >= 1, got {self.n_reservoir}")
+        if not 1 <= self.n_reservoir <= 1000:  # the reservoir matrix is N x N, each tick O(N²)
+            raise ValueError(f"wesn.n_reservoir must be in [1, 1000], got {self.n_reservoir}")
         if not 0 < self.spectral_radius < 1:
             raise ValueError(
                 f"wesn.spectral_radius must be in (0, 1) (echo-state property), "

@@ -40,6 +40,16 @@ def _positive(section: str, name: str, value: float) -> None:
         raise ValueError(f"{section}.{name} must be > 0, got {value}")
 
 
+MAX_POINTS = 1000
+"""Most components (multisine) or waypoints (scurve, ramp_hold) of one reference: sampling
+costs ticks × points."""
+
+
+def _at_most(name: str, values: tuple[float, ...]) -> None:
+    if len(values) > MAX_POINTS:
+        raise ValueError(f"{name} must have at most {MAX_POINTS} values, got {len(values)}")
+
+
 @dataclasses.dataclass(frozen=True)
 class SineReference:
     """y_d = offset + amplitude·sin(2π·frequency·t + phase).
@@ -83,7 +93,7 @@ class MultiSineReference:
     Attributes
     ----------
     amplitudes : list of float
-        A_j, rad.
+        A_j, rad; at most 1000 components.
     frequencies : list of float
         f_j, Hz, same length.
     phases : list of float
@@ -100,6 +110,7 @@ class MultiSineReference:
     offset: float = 0.0
 
     def __post_init__(self) -> None:
+        _at_most("reference.amplitudes", self.amplitudes)
         if len(self.amplitudes) != len(self.frequencies) or not self.amplitudes:
             raise ValueError(
                 "reference.amplitudes and reference.frequencies must be non-empty and of equal "
@@ -136,7 +147,7 @@ class SCurveReference:
     Attributes
     ----------
     positions : list of float
-        Rest positions, rad: the start, then one per move.
+        Rest positions, rad: the start, then one per move (at most 1000).
     move_starts : list of float
         Start time of each move, s, at least ``move_time`` apart.
     move_time : float
@@ -151,6 +162,7 @@ class SCurveReference:
 
     def __post_init__(self) -> None:
         _positive("reference", "move_time", self.move_time)
+        _at_most("reference.positions", self.positions)
         if len(self.positions) != len(self.move_starts) + 1:
             raise ValueError(
                 "reference.positions must have one more entry than reference.move_starts, got "
@@ -190,7 +202,7 @@ class RampHoldReference:
     Attributes
     ----------
     times : list of float
-        Waypoint times, s, increasing by at least ``blend``.
+        Waypoint times, s, increasing by at least ``blend`` (at most 1000).
     angles : list of float
         Waypoint angles, rad.
     blend : float
@@ -205,6 +217,7 @@ class RampHoldReference:
 
     def __post_init__(self) -> None:
         _positive("reference", "blend", self.blend)
+        _at_most("reference.times", self.times)
         if len(self.times) != len(self.angles) or len(self.times) < 2:
             raise ValueError(
                 "reference.times and reference.angles must have equal length >= 2, got "
