@@ -304,6 +304,11 @@ _TOO_BIG = {
     "plant.geometry.load_teeth": "[plant.geometry]\nload_teeth = 100000000\n",
     "control_period": "control_period = 1.0\n",  # 2000 physics steps per tick
     "plant.geometry.pinion_teeth": "[plant.geometry]\npinion_teeth = 1000000\n",
+    "controllers.proposed.wesn_load.n_reservoir": "[controllers.proposed.wesn_load]\nn_reservoir = 1000000000\n",
+    "controllers.proposed.chd.n_substeps": "[controllers.proposed.chd]\nn_substeps = 1000000000\n",
+    "reference.amplitudes": '[reference]\nkind = "multisine"\namplitudes = [' + ", ".join(["0.001"] * 1001)
+    + "]\nfrequencies = [" + ", ".join(["0.1"] * 1001) + "]\n",
+    "controllers.proposed.wesn_load.learning_rate": "[controllers.proposed.wesn_load]\nlearning_rate = 1e7\n",
 }
 _WRONG_TYPE = {
     "reference.frequency": '[reference]\nkind = "sine"\nfrequency = "0.125"\n',

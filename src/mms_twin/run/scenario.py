@@ -410,7 +410,8 @@ def _locate(loc: list[Any], msg: str) -> tuple[str, str]:
     m = _OWN_PATH.match(msg)
     if m and names:
         own = m.group(1).replace("[]", "").split(".")
-        if own[0] == names[-1]:
+        # the spec's own name for itself ("wesn", "dsc") stands for the table pydantic located
+        if own[0] == names[-1] or len(own) > 1:
             rest = ".".join(own[1:])
             return (f"{field}.{rest}" if rest else field), m.group(2)
     if names and msg.startswith(f"{names[-1]} "):
