@@ -152,6 +152,7 @@ def claim_output_dir(target: str | os.PathLike[str], *, force: bool = False,
     _check_target(target, force=force, option=option)
     lock_path = target.parent / f".{target.name}.lock"
     with _lock(lock_path, target, option):
+        _check_target(target, force=force, option=option)  # again: a run may have just finished
         try:
             staging = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".partial"))
         except OSError as err:
