@@ -25,6 +25,7 @@ from __future__ import annotations
 import os
 import re
 import socket
+import time
 import urllib.parse
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -41,8 +42,9 @@ if TYPE_CHECKING:
 
 __all__ = ["JOINT_NAMES", "TIMELINE", "RerunSink", "body_meshes", "check_viewer_url", "wesn_signal_columns"]
 
-CONNECT_TIMEOUT = 1.0
-"""s, how long the sink tries to reach a ``connect_url`` viewer before giving it up."""
+CONNECT_TIMEOUT = 1.5
+"""s, how long the sink tries to reach a ``connect_url`` viewer, or waits for a spawned one to
+come up, before giving it up (the run goes on; the file sink is unaffected)."""
 FLUSH_TIMEOUT = 2.0
 """s, how long :meth:`RerunSink.close` waits for a live viewer to take the data."""
 
@@ -61,6 +63,16 @@ def check_viewer_url(url: str) -> str:
     except ValueError:
         return f"invalid port in {url!r}"
     return ""
+
+
+def _wait_for_viewer(url: str, timeout: float) -> str:
+    """``''`` once the viewer at ``url`` accepts a connection, else why not after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    problem = _unreachable(url, min(0.2, timeout))
+    while problem and time.monotonic() < deadline:
+        time.sleep(0.05)
+        problem = _unreachable(url, min(0.2, max(0.01, deadline - time.monotonic())))
+    return problem and f"{problem.replace(' unreachable', ' did not come up')} within {timeout:g} s"
 
 
 def _unreachable(url: str, timeout: float) -> str:
@@ -305,7 +317,12 @@ class RerunSink:
         if spawn:
             # Start the viewer without connecting, so it can be one sink among several.
             rr.spawn(port=spawn_port, connect=False)
-            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{spawn_port}/proxy"))
+            spawned = f"rerun+http://127.0.0.1:{spawn_port}/proxy"
+            problem = _wait_for_viewer(spawned, CONNECT_TIMEOUT)  # headless: no viewer comes up
+            if problem:
+                self.stream_error = f"spawned {problem}"
+            else:
+                sinks.append(rr.GrpcSink(spawned))
         if connect_url is not None:
             problem = check_viewer_url(connect_url) or _unreachable(connect_url, CONNECT_TIMEOUT)
             if problem:
