@@ -661,3 +661,15 @@ def test_a_viewer_that_goes_away_mid_run_costs_the_file_nothing(tmp_path):
     rows = sum(chunk.to_record_batch().num_rows for chunk in RrdReader(str(path)).store().stream()
                if chunk.entity_path == "/error" and not chunk.is_static)
     assert rows == 1200
+
+
+def test_waiting_for_a_spawned_viewer_gives_up_and_sees_one_that_listens():
+    from mms_twin.io.rerun_sink import _wait_for_viewer
+
+    with socket.socket() as listening:
+        listening.bind(("127.0.0.1", 0))
+        listening.listen()
+        port = listening.getsockname()[1]
+        assert _wait_for_viewer(f"rerun+http://127.0.0.1:{port}/proxy", 1.0) == ""
+    problem = _wait_for_viewer(f"rerun+http://127.0.0.1:{port}/proxy", 0.3)  # closed now
+    assert "did not come up" in problem and "within 0.3 s" in problem
