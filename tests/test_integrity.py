@@ -612,7 +612,8 @@ def test_soak_short_form_memory_flat_weights_bounded_no_sample_lost():
 
     report = soak(seconds=8.0, scenario_path=ROOT / "scenarios" / "paper_sine.toml")
     assert report.ticks == report.expected_ticks == 8000
-    assert report.grid_ok and report.finite_ok and report.recording_ok
+    assert report.grid_ok and report.finite_ok
+    assert report.rss_growth_limit <= 1024 * 1024
     assert report.wesn_norm_max, "proposed logs its WESN weight norms"
     for key, value in report.wesn_norm_max.items():
         assert 0 < value <= report.wesn_norm_bound[key] < math.inf, key

@@ -1,9 +1,13 @@
 """A soak: one long closed-loop run with the resident memory, the WESN weights and the samples watched.
 
 ``python -m mms_twin.run.soak --seconds 600`` runs ``scenarios/paper_sine.toml`` (or
-``--scenario``) for 600 s of simulated time with ``proposed`` on the MuJoCo twin, recording to a
-temporary ``.rrd`` as a real run does, and prints what it measured; exit 1 if a claim fails. The
-test suite runs a short form (tests/test_integrity.py).
+``--scenario``) for 600 s of simulated time with ``proposed`` on the MuJoCo twin and prints what
+it measured; exit 1 if a claim fails. The test suite runs a short form (tests/test_integrity.py).
+``--recording`` also records to a temporary ``.rrd`` as a real run does: measured on rerun-sdk
+0.46, the SDK's file sink then grows the RSS by ~1.7 MiB per simulated minute, in proportion to the
+chunks written (none without the sink; same growth with synthetic chunks and no simulation), so
+the memory claim is about the twin, the controller and the trace, and ``--recording`` shows the
+sink's share as a failed "flat".
 
 Claims checked (issue 11):
 
@@ -54,7 +58,8 @@ class SoakReport:
     ticks, expected_ticks : int
         Trace rows written, and control ticks the scenario asks for.
     grid_ok, finite_ok, recording_ok : bool
-        Times on t_k = k·T exactly; every trace value finite; the ``.rrd`` written and non-empty.
+        Times on t_k = k·T exactly; every trace value finite; the ``.rrd`` written and non-empty
+        (True when not recorded).
     rss_samples : tuple of (float, int)
         (simulated time s, RSS bytes) after each chunk.
     rss_growth : int
@@ -63,6 +68,8 @@ class SoakReport:
         Bytes the growth may reach and still count as flat.
     wesn_norm_max, wesn_norm_bound : dict of str -> float
         Largest logged weight norm of each network and its σ-modification bound.
+    recorded : bool
+        Whether the run was recorded to an ``.rrd``.
     """
 
     sim_seconds: float
@@ -76,6 +83,7 @@ class SoakReport:
     rss_growth_limit: int
     wesn_norm_max: dict[str, float]
     wesn_norm_bound: dict[str, float]
+    recorded: bool = False
 
     @property
     def memory_flat(self) -> bool:
@@ -105,8 +113,8 @@ class SoakReport:
         for key in self.wesn_norm_max:
             lines.append(f"  {key}: max {self.wesn_norm_max[key]:.4g} <= bound {self.wesn_norm_bound[key]:.4g}: "
                          f"{'ok' if self.wesn_norm_max[key] <= self.wesn_norm_bound[key] else 'EXCEEDED'}")
-        lines.append(f"  samples: grid {'ok' if self.grid_ok else 'BROKEN'}, finite {'ok' if self.finite_ok else 'NO'}, "
-                     f"recording {'ok' if self.recording_ok else 'MISSING'}")
+        lines.append(f"  samples: grid {'ok' if self.grid_ok else 'BROKEN'}, finite {'ok' if self.finite_ok else 'NO'}"
+                     + (f", recording {'ok' if self.recording_ok else 'MISSING'}" if self.recorded else ""))
         lines.append(f"soak {'ok' if self.ok else 'FAILED'}")
         return "\n".join(lines)
 
@@ -122,8 +130,8 @@ def _wesn_bound(norm: np.ndarray, error: np.ndarray, *, n: int, gain: float, sig
 
 
 def soak(*, seconds: float = 600.0, scenario_path: str | os.PathLike[str] | None = None,
-         controller: str = "proposed", recording: bool = True,
-         rss_growth_limit: int = 16 * 1024 * 1024) -> SoakReport:
+         controller: str = "proposed", recording: bool = False,
+         rss_growth_limit: int = 1024 * 1024) -> SoakReport:
     """Run the closed loop for ``seconds`` and check memory, WESN weights and samples.
 
     Parameters
@@ -135,9 +143,11 @@ def soak(*, seconds: float = 600.0, scenario_path: str | os.PathLike[str] | None
     controller : str
         Controller to run (default ``proposed``; the WESN check needs a DSC variant).
     recording : bool
-        Also record to a temporary ``.rrd`` through :class:`~mms_twin.io.rerun_sink.RerunSink`.
+        Also record to a temporary ``.rrd`` through :class:`~mms_twin.io.rerun_sink.RerunSink`
+        (default off: see the module notes on the SDK's own growth).
     rss_growth_limit : int
-        Bytes of RSS growth after the first quarter still counted as flat (allocator noise).
+        Bytes of RSS growth after the first quarter still counted as flat (allocator noise;
+        default 1 MiB).
     """
     from mms_twin.run.build import build_controller, design_model, make_plant, seeds
     from mms_twin.run.faults import FaultSchedule
@@ -198,7 +208,7 @@ def soak(*, seconds: float = 600.0, scenario_path: str | os.PathLike[str] | None
         sim_seconds=result.ticks * scenario.control_period, ticks=result.ticks, expected_ticks=expected,
         grid_ok=grid_ok, finite_ok=finite_ok, recording_ok=recording_ok, rss_samples=tuple(samples),
         rss_growth=int(growth), rss_growth_limit=int(rss_growth_limit),
-        wesn_norm_max=norm_max, wesn_norm_bound=norm_bound,
+        wesn_norm_max=norm_max, wesn_norm_bound=norm_bound, recorded=recording,
     )
 
 
@@ -207,10 +217,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=600.0, help="simulated seconds (default 600)")
     parser.add_argument("--scenario", default=None, help="scenario file (default scenarios/paper_sine.toml)")
     parser.add_argument("--controller", default="proposed")
-    parser.add_argument("--no-recording", action="store_true", help="leave the Rerun recording out")
+    parser.add_argument("--recording", action="store_true",
+                        help="also record to a temporary .rrd (the Rerun SDK's file sink grows the RSS)")
     args = parser.parse_args(argv)
+    if not args.seconds > 0:
+        parser.error(f"--seconds must be > 0, got {args.seconds}")
     report = soak(seconds=args.seconds, scenario_path=args.scenario, controller=args.controller,
-                  recording=not args.no_recording)
+                  recording=args.recording)
     print(report.summary())
     return 0 if report.ok else 1
 
