@@ -674,3 +674,13 @@ def test_waiting_for_a_spawned_viewer_gives_up_and_sees_one_that_listens():
         assert _wait_for_viewer(f"rerun+http://127.0.0.1:{port}/proxy", 1.0) == ""
     problem = _wait_for_viewer(f"rerun+http://127.0.0.1:{port}/proxy", 0.3)  # closed now
     assert "did not come up" in problem and "within 0.3 s" in problem
+
+
+@pytest.mark.parametrize("argv", [["run"], ["bogus"], ["run", "x.toml", "--seeds", "2"], ["compare", "x", "--seeds", "two"],
+                                  ["run", "x.toml", "--spawn", "--connect", "rerun+http://h:1/proxy"]])
+def test_argument_errors_are_one_line_and_exit_2(argv, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
+    line = one_line(capsys.readouterr().err)
+    assert line.startswith("mms-twin: error: mms-twin") and "--help" in line

@@ -223,8 +223,16 @@ def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
     return ExitCode.OK
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (exit 2), like every other input error."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        print(f"mms-twin: error: {self.prog}: {message} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(ExitCode.INVALID)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="mms-twin",
         description="Digital twin of a four-motor servomechanism with contact backlash (MuJoCo), "
         "the modified-DSC/bias-torque controller and its baselines.",
