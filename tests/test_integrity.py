@@ -684,3 +684,32 @@ def test_argument_errors_are_one_line_and_exit_2(argv, capsys):
     assert exit_.value.code == 2
     line = one_line(capsys.readouterr().err)
     assert line.startswith("mms-twin: error: mms-twin") and "--help" in line
+
+
+def test_a_full_disk_mid_run_drops_the_recording_whole_not_half(tmp_path):
+    """The file sink's writes fail part way (a file-size limit stands in for a full disk)."""
+    import resource
+
+    from mms_twin.io.rerun_sink import RerunSink
+    from mms_twin.io.trace import standard_columns
+
+    def chunk(k: int, n: int = 500) -> dict:
+        rng = np.random.default_rng(k)
+        cols = {name: rng.random(n) for name in standard_columns([])}
+        cols["time"] = (np.arange(n) + k * n) * 1e-3
+        return cols
+
+    sink = RerunSink(recording_path=tmp_path / "recording.rrd", backlash_half_width=1e-3)
+    sink.send_chunk(chunk(0))  # the file starts fine
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, hard))
+    try:
+        for k in range(1, 30):
+            sink.send_chunk(chunk(k))  # never raises: the loss shows at close
+        with pytest.raises(OSError, match="recording file could not be written"):
+            sink.close()
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, previous)
+    assert list(tmp_path.iterdir()) == [], "neither a truncated recording.rrd nor its partial file"

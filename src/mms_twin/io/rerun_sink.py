@@ -625,16 +625,24 @@ class RerunSink:
         if self._columns is None:
             # Nothing was sent: still attach the sinks so the file is a valid empty recording.
             self._start(())
+        file_error = ""
         try:
             self._rec.flush(timeout_sec=self.flush_timeout)
         except RuntimeError as exc:
-            # A viewer that went away must not cost the run its file: note it and carry on.
-            self.stream_error = str(exc)
+            # The SDK says which sink failed only in words: its file writer ("File-writer
+            # thread shut down prematurely" after a full disk), else a viewer. A viewer that
+            # went away must not cost the run its file: note it and carry on.
+            live = any(not isinstance(sink, self._rr.FileSink) for sink in self._sinks)
+            if self._partial is not None and (not live or "file" in str(exc).lower()):
+                file_error = " ".join(str(exc).split())
+            else:
+                self.stream_error = str(exc)
         finally:
             self._rec.disconnect()  # closes the file sink, writing its footer
         if self._partial is not None and self._path is not None:
-            if not self._partial.is_file() or self._partial.stat().st_size == 0:
-                raise OSError(f"the recording file {self._partial.name} was not written")
+            if file_error or not self._partial.is_file() or self._partial.stat().st_size == 0:
+                self._partial.unlink(missing_ok=True)  # never a recording that is not whole
+                raise OSError(f"the recording file could not be written ({file_error or 'no data reached it'})")
             os.replace(self._partial, self._path)
         return self._path
 
