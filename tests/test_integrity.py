@@ -713,3 +713,28 @@ def test_a_full_disk_mid_run_drops_the_recording_whole_not_half(tmp_path):
         resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
         signal.signal(signal.SIGXFSZ, previous)
     assert list(tmp_path.iterdir()) == [], "neither a truncated recording.rrd nor its partial file"
+
+
+def test_an_interrupted_comparison_keeps_what_ran_and_marks_the_rest(tmp_path, monkeypatch):
+    from mms_twin.run import runner
+
+    make = runner.make_plant
+
+    class Interrupted(_DivergesAtOnce):
+        calls = 0
+
+        def step(self, *args, **kwargs):
+            Interrupted.calls += 1
+            if Interrupted.calls == 50:
+                raise KeyboardInterrupt
+            return self._plant.step(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "make_plant", lambda scenario: Interrupted(make(scenario)))
+    path = write_scenario(tmp_path, duration=0.2)
+    code, _, _ = cli("compare", path, "--controllers", "pid,proposed", "--out", tmp_path / "cmp", "--jobs", "1")
+    assert code == ExitCode.INTERRUPTED
+    table = (tmp_path / "cmp" / "comparison.md").read_text()
+    assert "`pid` **INTERRUPTED** (interrupted at t = 0.0490 s (SIGINT))" in table
+    assert "`proposed` **INTERRUPTED** (not run" in table
+    assert summary(tmp_path / "cmp" / "pid")["termination"] == "interrupted"
+    assert not (tmp_path / "cmp" / "proposed").exists()

@@ -172,7 +172,8 @@ def _cmd_compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
     print(f"results in {out_dir}/: comparison.json, comparison.md, *.png, one folder per controller")
     ends = {s["termination"] for s in summaries.values()}
     if "interrupted" in ends:
-        return ExitCode.INTERRUPTED
+        by_sigterm = any("SIGTERM" in s["message"] for s in summaries.values())
+        return ExitCode.TERMINATED if by_sigterm else ExitCode.INTERRUPTED
     if "errored" in ends:
         return ExitCode.INTERNAL
     return ExitCode.DIVERGED if "diverged" in ends else ExitCode.OK

@@ -185,8 +185,21 @@ def _compare_into(
         else:
             with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
                 futures = {pool.submit(_run_one, data, *key, d, commands[key]): key for key, d in runs.items()}
-                for fut in concurrent.futures.as_completed(futures):
-                    done(futures[fut], fut.result())
+                try:
+                    for fut in concurrent.futures.as_completed(futures):
+                        done(futures[fut], fut.result())
+                except KeyboardInterrupt as exc:  # Ctrl-C/SIGTERM reach the workers too: keep theirs
+                    by = getattr(exc, "signal_name", "SIGINT")
+                    for fut, key in futures.items():
+                        if key in summaries:
+                            continue
+                        try:
+                            done(key, fut.result(timeout=60))
+                        except BaseException:  # noqa: BLE001 - cancelled or lost with its worker
+                            fut.cancel()
+                            summaries[key] = {"controller": key[0], "seed": key[1], "termination": "interrupted",
+                                              "message": f"not run (the comparison was interrupted, {by})",
+                                              "metrics": {}, "design": None}
 
     first = seed_list[0]
 
