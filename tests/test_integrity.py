@@ -738,3 +738,9 @@ def test_an_interrupted_comparison_keeps_what_ran_and_marks_the_rest(tmp_path, m
     assert "`proposed` **INTERRUPTED** (not run" in table
     assert summary(tmp_path / "cmp" / "pid")["termination"] == "interrupted"
     assert not (tmp_path / "cmp" / "proposed").exists()
+
+
+def test_a_file_stem_that_is_no_plain_name_still_gives_a_safe_default_name(tmp_path):
+    path = tmp_path / "my run (v2).toml"
+    path.write_text('duration = 0.3\n[plant]\nkind = "lumped"\n')
+    assert load_scenario(path).name == "my_run__v2_"

@@ -512,5 +512,12 @@ def load_scenario(path: str | Path) -> Scenario:
             data = tomllib.loads(text)
         except (tomllib.TOMLDecodeError, RecursionError) as err:
             raise ScenarioError(source, "", f"not valid TOML ({err})") from None
-        data.setdefault("name", path.stem)
+        data.setdefault("name", default_name(path))
     return parse_scenario(data, source=source)
+
+
+def default_name(path: str | Path) -> str:
+    """The name of a scenario file without ``name``: its stem, made a plain folder name
+    (``my run.toml`` -> ``my_run``)."""
+    stem = re.sub(r"[^A-Za-z0-9_.+=-]", "_", Path(path).stem).lstrip(".")[:100]
+    return stem or "scenario"
