@@ -29,7 +29,8 @@ EXIT_OK, EXIT_ENVELOPE, EXIT_INVALID, EXIT_DIVERGED = (
 
 
 def _fail(message: str, code: ExitCode = ExitCode.INVALID) -> ExitCode:
-    print(f"mms-twin: error: {message}", file=sys.stderr)
+    """Print ``message`` as the one error line (whitespace, newlines included, collapsed)."""
+    print(f"mms-twin: error: {' '.join(str(message).split())}", file=sys.stderr)
     return code
 
 
@@ -217,8 +218,8 @@ def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
     error = _unknown_controllers([args.controller])
     if error:
         return _fail(f"--controller: {error}")
-    if not args.seconds > 0:
-        return _fail(f"--seconds: must be > 0, got {args.seconds}")
+    if not (math.isfinite(args.seconds) and 0 < args.seconds <= 600):
+        return _fail(f"--seconds: must be a number in (0, 600], got {args.seconds}")
 
     print(bench(seconds=args.seconds, controller=args.controller))
     return ExitCode.OK
@@ -338,8 +339,6 @@ def _handle(exc: Exception, *, debug: bool) -> ExitCode:
         return _fail(str(exc))
     if isinstance(exc, IsADirectoryError):
         return _fail(f"{exc.filename}: is a folder, expected a file")
-    if isinstance(exc, FileNotFoundError):
-        return _fail(f"{exc.filename}: no such file")
     if isinstance(exc, OSError):  # the environment: permissions, a full disk, a lost network
         where = f"{exc.filename}: " if exc.filename else ""
         return _fail(f"{where}{exc.strerror or ' '.join(str(exc).split())}")

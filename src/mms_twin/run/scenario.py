@@ -489,6 +489,8 @@ def load_scenario(path: str | Path) -> Scenario:
     source = str(path)
     if path.is_dir():
         raise ScenarioError(source, "", "is a folder, expected a scenario .toml or a summary.json")
+    if path.exists() and not path.is_file():
+        raise ScenarioError(source, "", "not a regular file (expected a scenario .toml or a summary.json)")
     if not path.is_file():
         raise ScenarioError(source, "", "no such file (expected a scenario .toml or a summary.json)")
     try:
