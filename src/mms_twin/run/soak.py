@@ -222,8 +222,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not args.seconds > 0:
         parser.error(f"--seconds must be > 0, got {args.seconds}")
-    report = soak(seconds=args.seconds, scenario_path=args.scenario, controller=args.controller,
-                  recording=args.recording)
+    from mms_twin.run.scenario import ScenarioError
+
+    try:
+        report = soak(seconds=args.seconds, scenario_path=args.scenario, controller=args.controller,
+                      recording=args.recording)
+    except ScenarioError as err:
+        print(f"soak: error: {err}", file=sys.stderr)
+        return 2
     print(report.summary())
     return 0 if report.ok else 1
 
