@@ -463,7 +463,11 @@ def parse_scenario(data: Mapping[str, Any], *, source: str = "<scenario>") -> Sc
     """
     if not isinstance(data, Mapping):
         raise ScenarioError(source, "", f"expected a table of scenario keys, got {_shown(data)}")
-    for path, value in _non_finite(data, []):
+    try:
+        bad = list(_non_finite(data, []))
+    except RecursionError:
+        raise ScenarioError(source, "", "tables nested too deeply") from None
+    for path, value in bad:
         field = _dotted(path)
         if isinstance(value, float):
             raise ScenarioError(source, field, f"must be a finite number, got {value}")
