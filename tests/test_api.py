@@ -128,7 +128,7 @@ def test_load_scenario_overrides_are_validated_like_the_file(tmp_path):
     with pytest.raises(ScenarioError) as err:
         mms_twin.load_scenario(path, plant__geometry__circular_backlashh=1e-3)
     assert str(err.value).startswith(str(path)) and "plant.geometry.circular_backlashh" in str(err.value)
-    with pytest.raises(ScenarioError, match=r"duration: Input should be greater than 0"):
+    with pytest.raises(ScenarioError, match=r"duration: must be > 0, got -1.0"):
         mms_twin.load_scenario(path, duration=-1.0)
     with pytest.raises(ScenarioError, match=r"duration\.x: duration is a value, not a table"):
         mms_twin.load_scenario(path, duration__x=1)

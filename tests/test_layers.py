@@ -4,6 +4,7 @@ and its imports (module level and inside functions) are checked against its room
     interface  -> nothing of mms_twin
     data       -> nothing of mms_twin         (package data handles)
     _jit       -> nothing of mms_twin         (numba compiled on first call)
+    exit_codes -> nothing of mms_twin         (the CLI's exit codes, raised from run/)
     control    -> interface, control          (never MuJoCo, Rerun, gymnasium)
     plant      -> interface, data, plant      (never control: what both share is the interface)
     io         -> interface, data, control, plant, io
@@ -29,10 +30,11 @@ ROOMS = {
     "interface": ("mms_twin.interface",),
     "data": ("mms_twin.data",),
     "_jit": ("mms_twin._jit",),
+    "exit_codes": ("mms_twin.exit_codes",),
     "control": ("mms_twin.interface", "mms_twin._jit", "mms_twin.control"),
     "plant": ("mms_twin.interface", "mms_twin._jit", "mms_twin.data", "mms_twin.plant"),
-    "io": ("mms_twin.interface", "mms_twin._jit", "mms_twin.data", "mms_twin.control", "mms_twin.plant", "mms_twin.io"),
-    "run": ("mms_twin.interface", "mms_twin._jit", "mms_twin.data", "mms_twin.control", "mms_twin.plant", "mms_twin.io",
+    "io": ("mms_twin.interface", "mms_twin._jit", "mms_twin.exit_codes", "mms_twin.data", "mms_twin.control", "mms_twin.plant", "mms_twin.io"),
+    "run": ("mms_twin.interface", "mms_twin._jit", "mms_twin.exit_codes", "mms_twin.data", "mms_twin.control", "mms_twin.plant", "mms_twin.io",
             "mms_twin.run"),
 }
 FORBIDDEN_THIRD_PARTY = {

@@ -221,7 +221,7 @@ def test_a_missing_class_or_a_non_controller_is_exit_2(tmp_path, monkeypatch, ca
 
 WRONG_PARAMS = {
     "unknown_key": ("kpp = 1.0", f"controllers.{PLUGIN}.kpp: unknown key"),
-    "bad_type": ('kp = "stiff"', f"controllers.{PLUGIN}.kp: Input should be a valid number"),
+    "bad_type": ('kp = "stiff"', f"controllers.{PLUGIN}.kp: expected a number, got the string 'stiff'"),
     "range": ("kp = -1.0", "kp must be > 0, got -1.0"),
 }
 

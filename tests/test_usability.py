@@ -181,8 +181,10 @@ def test_report_rebuilds_the_comparison_from_run_folders_without_simulating(tmp_
     comparison = json.loads((out / "comparison.json").read_text())
     assert list(comparison) == ["pid", "proposed"]
     for name in comparison:
-        runs = [read_summary(tmp_path / f"{name}-{s}")["metrics"]["steady_rms_error"] for s in (3, 4)]
-        assert comparison[name]["steady_rms_error"] == pytest.approx(np.mean(runs), rel=1e-12)
+        # (the runs are shorter than the steady window: its metrics are null, the whole run's are not)
+        runs = [read_summary(tmp_path / f"{name}-{s}")["metrics"]["rms_error"] for s in (3, 4)]
+        assert comparison[name]["rms_error"] == pytest.approx(np.mean(runs), rel=1e-12)
+        assert comparison[name]["steady_rms_error"] is None
     for png in ("error.png", "reversal.png", "metrics.png"):
         assert (out / png).is_file()
     assert "nothing re-simulated" in stdout

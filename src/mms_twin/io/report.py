@@ -106,12 +106,30 @@ def _present(metrics_by_controller: Mapping[str, Mapping[str, float | None]], ke
     return any(m.get(key) is not None for m in metrics_by_controller.values())
 
 
-def markdown_table(metrics_by_controller: Mapping[str, Mapping[str, float | None]]) -> str:
+def _label(name: str, status: Mapping[str, str]) -> str:
+    """``name`` in backticks, with how its run ended in bold capitals unless it completed."""
+    state = status.get(name, "completed")
+    if state == "completed":
+        return f"`{name}`"
+    kind, _, detail = state.partition(":")
+    detail = " ".join(detail.split()).replace("|", r"\|")
+    return f"`{name}` **{kind.upper()}**" + (f" ({detail})" if detail else "")
+
+
+def markdown_table(
+    metrics_by_controller: Mapping[str, Mapping[str, float | None]],
+    status: Mapping[str, str] | None = None,
+) -> str:
     """A Markdown table, one row per controller, columns :data:`TABLE_COLUMNS` (headline first).
 
-    A metric a controller did not report (or NaN) shows as ``–``; a column no controller reports
-    (``None`` everywhere, e.g. step metrics of a sine) is left out. Values go through :func:`format_value` (no count is rounded away).
+    A metric a controller did not report (or NaN: computed over no data) shows as ``–``; a column
+    no controller reports (``None`` everywhere, e.g. step metrics of a sine) is left out. Values
+    go through :func:`format_value` (no count is rounded away). ``status`` maps a controller to
+    how its run ended (``completed``, ``diverged``, ``interrupted``, ``errored``, possibly with
+    where); anything but ``completed`` is written in bold capitals next to the controller's name,
+    so a diverged run's numbers are never read as a result.
     """
+    status = status or {}
     columns = [c for c in TABLE_COLUMNS if _present(metrics_by_controller, c[0])]
     # A literal '|' would end a cell: escape it (GitHub-flavoured Markdown).
     header = "| controller | " + " | ".join(h.replace("|", r"\|") for _, h, _, _ in columns) + " |"
@@ -119,7 +137,7 @@ def markdown_table(metrics_by_controller: Mapping[str, Mapping[str, float | None
     lines = [header, rule]
     for name, metrics in metrics_by_controller.items():
         cells = [format_value(metrics.get(key), scale, 4) for key, _, scale, _ in columns]
-        lines.append(f"| `{name}` | " + " | ".join(cells) + " |")
+        lines.append(f"| {_label(name, status)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -152,6 +170,7 @@ def write_comparison(
     note: str = "",
     spread: Mapping[str, Mapping[str, Mapping[str, float]]] | None = None,
     steady_start: float = 0.0,
+    status: Mapping[str, str] | None = None,
 ) -> dict[str, Path]:
     """Write the comparison files for one scenario run with several controllers.
 
@@ -176,6 +195,8 @@ def write_comparison(
     steady_start : float, optional
         s; the signed error panels of ``error.png`` share y-limits fitted to the error after
         this time (and ρ∞), the start-up transient clipped and its peak noted.
+    status : mapping controller name -> str, optional
+        How each controller's run ended (see :func:`markdown_table`); default all completed.
 
     Returns
     -------
@@ -192,7 +213,7 @@ def write_comparison(
     paths = {"json": write_json(out / "comparison.json", metrics)}
     md = (
         f"# Controller comparison: `{scenario_name}`\n\n"
-        + markdown_table(metrics)
+        + markdown_table(metrics, status)
         + "\nErrors are load side (e = θ_m − y_d); torques and energies are motor side. "
         "Plots: `error.png`, `reversal.png`, `metrics.png`.\n\n"
         + (f"{note}\n\n" if note else "")

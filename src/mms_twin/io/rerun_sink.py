@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import os
 import re
-import warnings
+import socket
+import time
+import urllib.parse
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -38,7 +40,40 @@ from mms_twin.io.trace import CTRL_PREFIX, motor_columns
 if TYPE_CHECKING:
     import mujoco
 
-__all__ = ["JOINT_NAMES", "TIMELINE", "RerunSink", "body_meshes", "wesn_signal_columns"]
+__all__ = ["JOINT_NAMES", "TIMELINE", "RerunSink", "body_meshes", "check_viewer_url", "wesn_signal_columns"]
+
+CONNECT_TIMEOUT = 1.5
+"""s, how long the sink tries to reach a ``connect_url`` viewer, or waits for a spawned one to
+come up, before giving it up (the run goes on; the file sink is unaffected)."""
+FLUSH_TIMEOUT = 2.0
+"""s, how long :meth:`RerunSink.close` waits for a live viewer to take the data."""
+
+_VIEWER_SCHEMES = ("rerun", "rerun+http", "rerun+https")
+
+
+def check_viewer_url(url: str) -> str:
+    """``''`` if ``url`` is a Rerun viewer address (``rerun+http://host:port/proxy``), else the
+    one-line reason it is not."""
+    parsed = urllib.parse.urlsplit(url)
+    if parsed.scheme not in _VIEWER_SCHEMES or not parsed.hostname:
+        return (f"expected a Rerun viewer address like rerun+http://127.0.0.1:9876/proxy "
+                f"(scheme {', '.join(_VIEWER_SCHEMES)}), got {url!r}")
+    try:
+        parsed.port
+    except ValueError:
+        return f"invalid port in {url!r}"
+    return ""
+
+
+def _unreachable(url: str, timeout: float) -> str:
+    """``''`` if a TCP connection to the viewer at ``url`` opens within ``timeout`` s, else why not."""
+    parsed = urllib.parse.urlsplit(url)
+    port = parsed.port or (443 if parsed.scheme == "rerun+https" else 9876)
+    try:
+        with socket.create_connection((parsed.hostname, port), timeout=timeout):
+            return ""
+    except OSError as err:
+        return f"viewer {url} unreachable ({err.strerror or err})"
 
 TIMELINE = "sim_time"
 """Name of the Rerun timeline (a duration, s of simulated time)."""
@@ -272,6 +307,9 @@ class RerunSink:
             raise ValueError(f"rerun.backlash_half_width must be >= 0, got {backlash_half_width}")
         if not display_rate > 0:
             raise ValueError(f"rerun.display_rate must be > 0, got {display_rate}")
+        # The SDK's own log lines (multi-line gRPC errors on stderr) stay quiet unless asked for
+        # with RUST_LOG: a failing sink is reported once, in one line, by whoever runs it.
+        os.environ.setdefault("RUST_LOG", "off")
         import rerun as rr
 
         self._rr = rr
@@ -288,8 +326,10 @@ class RerunSink:
         self._columns: tuple[str, ...] | None = None
         self._closed = False
         self.stream_error: str | None = None
-        """Why streaming to a viewer failed at close (``None``: it did not)."""
-        self.flush_timeout = 30.0
+        """Why streaming to a viewer failed (``None``: it did not). An unreachable
+        ``connect_url`` is given up in the constructor within ``CONNECT_TIMEOUT`` (the file sink
+        goes on); a viewer that goes away shows at :meth:`close`."""
+        self.flush_timeout = FLUSH_TIMEOUT
         """s, how long :meth:`close` waits for the sinks to take the data."""
 
         self._path = Path(recording_path) if recording_path is not None else None
@@ -297,9 +337,6 @@ class RerunSink:
             self._path.with_name(f".{self._path.name}.partial") if self._path is not None else None
         )
         sinks: list[Any] = []
-        self.viewer_error: str | None = None
-        """Why a live viewer (``spawn``/``web``) could not be started (``None``: it was, or none
-        was asked for). The run goes on without it; the file is unaffected."""
         self.web_url: str | None = None
         """With ``web``: the address to open in a browser."""
         self.viewer = None
@@ -310,7 +347,7 @@ class RerunSink:
                 self.viewer = spawn_viewer(port=spawn_port)
                 sinks.append(rr.GrpcSink(self.viewer.url))
             except ViewerUnavailable as err:
-                self.viewer_error = f"--spawn: {err}"
+                self.stream_error = f"--spawn: {err}"
         web_sink = None
         if web:
             from mms_twin.io.rerun_viewer import free_port, web_viewer_url
@@ -324,9 +361,13 @@ class RerunSink:
                                     connect_to=f"rerun+http://127.0.0.1:{grpc_port}/proxy")
                 self.web_url = web_viewer_url(web_port=web_port, grpc_port=grpc_port)
             except Exception as err:  # the web viewer is optional: never the run's end
-                self.viewer_error = f"--web: cannot serve the Rerun web viewer ({err})"
+                self.stream_error = f"--web: cannot serve the Rerun web viewer ({err})"
         if connect_url is not None:
-            sinks.append(rr.GrpcSink(connect_url))
+            problem = check_viewer_url(connect_url) or _unreachable(connect_url, CONNECT_TIMEOUT)
+            if problem:
+                self.stream_error = problem  # give the viewer up now; the file sink goes on
+            else:
+                sinks.append(rr.GrpcSink(connect_url))
         if self._partial is not None:
             self._partial.parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(self._partial))
@@ -661,17 +702,26 @@ class RerunSink:
         if self._columns is None:
             # Nothing was sent: still attach the sinks so the file is a valid empty recording.
             self._start(())
+        file_error = ""
         try:
             self._rec.flush(timeout_sec=self.flush_timeout)
             if self._web_rec is not None:
                 self._web_rec.flush(timeout_sec=self.flush_timeout)
         except RuntimeError as exc:
-            # A viewer that went away must not cost the run its file: note it and carry on.
-            self.stream_error = str(exc)
-            warnings.warn(f"Rerun stream failed, the recording file is still written: {exc}", stacklevel=2)
+            # The SDK says which sink failed only in words: its file writer ("File-writer
+            # thread shut down prematurely" after a full disk), else a viewer. A viewer that
+            # went away must not cost the run its file: note it and carry on.
+            live = any(not isinstance(sink, self._rr.FileSink) for sink in self._sinks)
+            if self._partial is not None and (not live or "file" in str(exc).lower()):
+                file_error = " ".join(str(exc).split())
+            else:
+                self.stream_error = str(exc)
         finally:
             self._main_rec.disconnect()  # closes the file sink, writing its footer
         if self._partial is not None and self._path is not None:
+            if file_error or not self._partial.is_file() or self._partial.stat().st_size == 0:
+                self._partial.unlink(missing_ok=True)  # never a recording that is not whole
+                raise OSError(f"the recording file could not be written ({file_error or 'no data reached it'})")
             os.replace(self._partial, self._path)
         return self._path
 
@@ -680,6 +730,21 @@ class RerunSink:
         if self._web_rec is not None:
             self._web_rec.disconnect()
             self._web_rec = None
+
+    def abort(self) -> None:
+        """Give up after a failure: stop sending, close the sinks, delete the partial file.
+
+        Never raises; a later :meth:`close` does nothing.
+        """
+        self._closed = True
+        self.enabled = False
+        try:
+            self._main_rec.disconnect()
+            self.stop_serving()
+        except Exception:  # noqa: BLE001 - already failing; leave nothing half-written
+            pass
+        if self._partial is not None:
+            self._partial.unlink(missing_ok=True)
 
     def __enter__(self) -> RerunSink:
         return self

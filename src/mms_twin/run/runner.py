@@ -2,17 +2,25 @@
 
 :func:`execute` is the one closed-loop run behind both ``mms-twin run`` (:func:`run_scenario`,
 which adds the files and the exit code) and the Python API's :func:`mms_twin.simulate`.
-:func:`run_scenario` is what ``mms-twin run`` calls. It writes ``summary.json``,
-``trace.parquet``, ``recording.rrd`` and ``quicklook.png`` into the output directory
-(docs/contracts.md; ``[outputs]`` switches each but the summary off), keeps
-what was recorded when the plant diverges, and returns a :class:`RunOutcome` whose ``exit_code``
-follows the CLI contract (0 ok, 1 envelope violated under ``check``, 3 diverged; 130 when
-stopped by Ctrl-C, with the rows recorded until then written as for a divergence).
+
+:func:`run_scenario` owns its output folder (:func:`mms_twin.io.run_dir.claim_output_dir`: every
+file is written into a fresh staging folder beside the target, which replaces the target as a
+whole at the end), writes ``summary.json``, ``trace.parquet``, ``recording.rrd`` and
+``quicklook.png`` (docs/contracts.md; ``[outputs]`` switches each but the summary off), keeps what
+was recorded when the plant diverges or the run is interrupted (SIGINT, SIGTERM), and returns a
+:class:`RunOutcome` whose ``exit_code`` is a :class:`mms_twin.exit_codes.ExitCode`.
+
+A failing recording or live stream (a Rerun error, a viewer gone, a full disk) never stops the
+simulation: the sink is dropped with one line on stderr, the failure is listed in
+``summary.json``'s ``sink_errors``, ``summary.json`` and ``trace.parquet`` are still written
+whole, and the exit code is 2 (``ExitCode.INVALID``: results complete, recording failed) unless a
+diverged, interrupted or failed-check run says more.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import shlex
 import sys
@@ -24,16 +32,20 @@ from typing import Any
 import numpy as np
 
 from mms_twin.control.base import Controller, DesignModel
+from mms_twin.exit_codes import ExitCode, interrupt_code
 from mms_twin.io.metrics import SETTLE_BAND_FRACTION, compute_metrics, step_responses
-from mms_twin.io.results import SUMMARY_FILE, TRACE_FILE, versions, write_json, write_trace
+from mms_twin.io.results import SUMMARY_FILE, TRACE_FILE, to_json_compatible, versions, write_json, write_trace
+from mms_twin.io.run_dir import claim_output_dir
 from mms_twin.run.build import build_controller, design_model, make_plant, seeds
 from mms_twin.run.faults import FaultSchedule
 from mms_twin.run.loop import LoopResult, Signals, Termination, run_loop
 from mms_twin.run.progress import Progress
 from mms_twin.run.scenario import Scenario
 
-EXIT_OK, EXIT_ENVELOPE, EXIT_INVALID, EXIT_DIVERGED = 0, 1, 2, 3
-EXIT_INTERRUPTED = 130  # the shell's convention for a run stopped by Ctrl-C (SIGINT)
+
+
+def _warn(message: str) -> None:
+    print(f"mms-twin: warning: {message}", file=sys.stderr)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +58,7 @@ class RunOutcome:
 
     summary: dict[str, Any]
     out_dir: Path
-    exit_code: int
+    exit_code: ExitCode
     trace: dict[str, np.ndarray]
     sink: Any = None
 
@@ -82,11 +94,18 @@ def _bound_checks(scenario: Scenario, metrics: dict[str, float]) -> dict[str, di
         "max_abs_error": scenario.check.max_abs_error,
         "reversal_peak_error": scenario.check.max_reversal_peak_error,
     }
-    return {
-        key: {"value": metrics[key], "bound": bound, "ok": bool(metrics[key] <= bound)}
-        for key, bound in bounds.items()
-        if bound is not None
-    }
+    checks = {}
+    for key, bound in bounds.items():
+        if bound is None:
+            continue
+        value = metrics[key]
+        if value is None or not math.isfinite(value):
+            # a bound over no data (no reversal, an empty steady window) proves nothing: it fails
+            what = "no reversal of the reference" if key == "reversal_peak_error" else "no finite error samples"
+            checks[key] = {"value": None, "bound": bound, "ok": False, "reason": f"no data ({what})"}
+        else:
+            checks[key] = {"value": value, "bound": bound, "ok": bool(value <= bound)}
+    return checks
 
 
 def _recording_properties(scenario: Scenario, label: str, metrics: dict[str, Any],
@@ -106,6 +125,89 @@ def _recording_properties(scenario: Scenario, label: str, metrics: dict[str, Any
         "controller": {"name": label, "params_json": json.dumps(params, sort_keys=True)},
         "metrics": {k: (float(v) if v is not None else None) for k, v in metrics.items()},
     }  # fmt: skip
+
+
+class _GuardedSink:
+    """The run's Rerun sink, dropped at its first failure so the simulation goes on.
+
+    Each failure becomes one ``{"sink", "reason"}`` entry of ``errors`` and one warning line.
+    """
+
+    def __init__(self, factory: Callable[[], Any], *, file_name: str | None, live: str | None,
+                 warn: Callable[[str], None]) -> None:
+        self.errors: list[dict[str, str]] = []
+        self._warn = warn
+        self._name = " and ".join(n for n in (file_name, live) if n) or "recording"
+        self.file_ok = file_name is not None
+        self._sink: Any = None
+        self._stream_error: str | None = None
+        try:
+            self._sink = factory()
+        except Exception as exc:  # noqa: BLE001 - any sink failure must not stop the run
+            self._fail(exc, "at start")
+        self._note_stream("at start")
+
+    def _note_stream(self, when: str) -> None:
+        """Report a live stream given up by the sink (the file sink goes on), once."""
+        error = getattr(self._sink, "stream_error", None)
+        if error and error != self._stream_error:
+            self._stream_error = error
+            reason = " ".join(str(error).split())
+            self.errors.append({"sink": "live stream", "when": when, "reason": reason})
+            then = "the run goes on without it" if when == "at start" else "the results are complete"
+            self._warn(f"live stream: {reason} ({when}); {then}")
+
+    def _fail(self, exc: BaseException, when: str) -> None:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        self.errors.append({"sink": self._name, "when": when, "reason": reason})
+        self._warn(f"{self._name}: {reason} ({when}); the simulation goes on without it")
+        self.file_ok = False
+        sink, self._sink = self._sink, None
+        if sink is not None:
+            try:
+                sink.abort()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def send_chunk(self, columns: Any, sim_time: float) -> None:
+        if self._sink is None:
+            return
+        try:
+            self._sink.send_chunk(columns)
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc, f"at t = {sim_time:.3f} s")
+
+    # -- what the live viewers left for the user (spawned viewer, web viewer) ------------------
+
+    @property
+    def viewer(self) -> Any:
+        return getattr(self._sink, "viewer", None)
+
+    @property
+    def web_url(self) -> str | None:
+        return getattr(self._sink, "web_url", None)
+
+    def stop_serving(self) -> None:
+        if self._sink is not None:
+            self._sink.stop_serving()
+
+    def set_properties(self, properties: Any, *, name: str) -> None:
+        if self._sink is None:
+            return
+        try:
+            self._sink.set_properties(properties, name=name)
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc, "at close")
+
+    def close(self) -> None:
+        if self._sink is None:
+            return
+        try:
+            self._sink.close()
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc, "at close")
+            return
+        self._note_stream("at close")
 
 
 ControllerBuilder = Callable[[DesignModel, np.random.Generator], Controller]
@@ -136,6 +238,7 @@ class Execution:
     termination: Termination
     checks_ok: bool
     sink: Any = None
+    interrupt: Any = None
 
 
 def execute(
@@ -150,6 +253,8 @@ def execute(
     web: bool = False,
     quiet: bool = False,
     command: str | None = None,
+    target: Path | None = None,
+    warn: Callable[[str], None] = _warn,
 ) -> Execution:
     """Build the plant and the controller, run the closed loop, compute metrics and the summary.
 
@@ -166,8 +271,12 @@ def execute(
     controller_label : str, optional
         What the summary calls the controller (default ``scenario.controller``).
     out_dir : Path, optional
-        Where ``recording.rrd`` goes and what the summary's ``command`` and ``files`` refer to;
-        None: no recording file, ``files`` all None.
+        Where ``recording.rrd`` goes (a staging folder while :func:`run_scenario` runs); None: no
+        recording file, ``files`` all None.
+    target : Path, optional
+        The folder the summary's ``command`` names (default ``out_dir``).
+    warn : callable, optional
+        Receives the one-line message of a failing sink (default: stderr).
     recording : bool, optional
         Write ``recording.rrd`` (needs ``out_dir``); default ``scenario.outputs.recording``.
     spawn, connect_url, web
@@ -191,21 +300,23 @@ def execute(
 
     sink = None
     if record or spawn or connect_url or web:
-        from mms_twin.io.rerun_sink import RerunSink  # rerun import is slow: only when used
+        def make_sink() -> Any:
+            from mms_twin.io.rerun_sink import RerunSink  # rerun import is slow: only when used
 
-        sink = RerunSink(
-            recording_path=out_dir / "recording.rrd" if record and out_dir is not None else None,
-            spawn=spawn,
-            connect_url=connect_url,
-            backlash_half_width=design.backlash_half_width,
-            model=_view_model(plant, scenario),
-            display_rate=scenario.outputs.display_rate,
-            recording_id=f"{scenario.name}-{label}-seed{scenario.seed}",
-            web=web,
-        )
-        # Live viewers are optional: say once why one is missing, or where it is, and go on.
-        if sink.viewer_error:
-            print(f"mms-twin: warning: {sink.viewer_error}; the run goes on without it", file=sys.stderr)
+            return RerunSink(
+                recording_path=out_dir / "recording.rrd" if record and out_dir is not None else None,
+                spawn=spawn,
+                connect_url=connect_url,
+                backlash_half_width=design.backlash_half_width,
+                model=_view_model(plant, scenario),
+                display_rate=scenario.outputs.display_rate,
+                recording_id=f"{scenario.name}-{label}-seed{scenario.seed}",
+                web=web,
+            )
+
+        live = (f"live viewer {connect_url}" if connect_url else
+                "spawned viewer" if spawn else "web viewer" if web else None)
+        sink = _GuardedSink(make_sink, file_name="recording.rrd" if record else None, live=live, warn=warn)
         if sink.viewer is not None:
             print(f"live view: Rerun viewer at {sink.viewer.url} (pid {sink.viewer.process.pid})", file=sys.stderr)
         if sink.web_url:
@@ -214,7 +325,7 @@ def execute(
 
     def on_chunk(trace, start: int, stop: int) -> None:
         if sink is not None:
-            sink.send_chunk(trace.as_dict(start, stop))
+            sink.send_chunk(trace.as_dict(start, stop), stop * scenario.control_period)
         progress.update(stop * scenario.control_period)
 
     # live viewers want frequent chunks; a file only needs few
@@ -246,16 +357,21 @@ def execute(
     checks_ok = envelope_ok and all(c["ok"] for c in bound_checks.values())
     sim_time = result.ticks * scenario.control_period
     quicklook = scenario.outputs.quicklook and write_trace and result.ticks > 1
+    sink_errors = sink.errors if sink is not None else []
+    recording_ok = record and sink is not None and sink.file_ok
+    if record and not recording_ok and out_dir is not None:
+        (out_dir / "recording.rrd").unlink(missing_ok=True)  # never a recording that is not whole
     if out_dir is not None:
+        named = target if target is not None else out_dir
         files = {
             "summary": SUMMARY_FILE,
             "trace": TRACE_FILE if write_trace else None,
-            "recording": "recording.rrd" if record else None,
+            "recording": "recording.rrd" if recording_ok else None,
             "quicklook": "quicklook.png" if quicklook else None,
         }
         # how to regenerate this run: the given command line, else re-run the resolved scenario
-        command = command or (f"mms-twin run {shlex.quote(str(out_dir / 'summary.json'))} "
-                              f"--out {shlex.quote(str(out_dir))}")
+        command = command or (f"mms-twin run {shlex.quote(str(named / 'summary.json'))} "
+                              f"--out {shlex.quote(str(named))} --force")
     else:
         files = {"summary": None, "trace": None, "recording": None, "quicklook": None}
     summary: dict[str, Any] = {
@@ -278,11 +394,14 @@ def execute(
         "control_period": scenario.control_period,
         "design": dataclasses.asdict(design),
         "files": files,
+        "sink_errors": sink_errors,
         "command": command,
         "versions": versions(),
         "scenario": scenario.resolved(),
     }
-    return Execution(summary=summary, trace=trace, termination=result.termination, checks_ok=checks_ok, sink=sink)
+    summary = to_json_compatible(summary)  # in memory exactly what the file says (NaN -> None)
+    return Execution(summary=summary, trace=trace, termination=result.termination, checks_ok=checks_ok,
+                     sink=sink, interrupt=result.interrupt)
 
 
 def run_scenario(
@@ -298,45 +417,78 @@ def run_scenario(
     build: ControllerBuilder | None = None,
     controller_label: str | None = None,
     recording: bool | None = None,
+    force: bool = False,
+    warn: Callable[[str], None] = _warn,
 ) -> RunOutcome:
-    """Run ``scenario`` and write its result files into ``out_dir`` (created if needed).
+    """Run ``scenario`` and write its result files into ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir : path-like
+        The run's folder. It must be new, empty, or (with ``force``) hold an earlier run, which
+        is then replaced as a whole (:func:`mms_twin.io.run_dir.claim_output_dir`).
+    force : bool, optional
+        Replace an earlier run in ``out_dir``.
+    warn : callable, optional
+        Receives the one-line message of a failing sink (default: stderr).
 
     ``build``, ``controller_label`` and ``recording`` pass through to :func:`execute` (the
     Python API's controller objects; a recording forced on or off).
-    """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    run = execute(
-        scenario, build=build, controller_label=controller_label, out_dir=out_dir,
-        recording=recording, spawn=spawn, connect_url=connect_url, web=web, quiet=quiet, command=command,
-    )
-    summary, trace = run.summary, run.trace
-    if summary["files"]["trace"]:
-        write_trace(out_dir / TRACE_FILE, trace)
-    if summary["files"]["quicklook"]:
-        from mms_twin.io.quicklook import write_quicklook
 
-        write_quicklook(
-            out_dir / "quicklook.png", trace, backlash_half_width=summary["design"]["backlash_half_width"],
-            steady_start=scenario.check.steady_start,
-            title=f"{scenario.name}: {summary['controller']} on {scenario.plant.kind}, seed {scenario.seed} "
-            f"({summary['termination']})",
+    Raises
+    ------
+    mms_twin.io.run_dir.OutputDirError
+        Before the first tick, when ``out_dir`` cannot be used.
+    KeyboardInterrupt
+        Ctrl-C or SIGTERM before the loop started (nothing is written).
+    """
+    target = Path(out_dir)
+    with claim_output_dir(target, force=force) as staging:
+        run = execute(
+            scenario, build=build, controller_label=controller_label, out_dir=staging, target=target,
+            recording=recording, spawn=spawn, connect_url=connect_url, web=web, quiet=quiet,
+            command=command, warn=warn,
         )
-    write_json(out_dir / SUMMARY_FILE, summary)  # last: a summary next to a trace means it is whole
+        summary, trace = run.summary, run.trace
+        if summary["files"]["trace"]:
+            write_trace(staging / TRACE_FILE, trace)
+        if summary["files"]["quicklook"]:
+            from mms_twin.io.quicklook import write_quicklook
+
+            write_quicklook(
+                staging / "quicklook.png", trace, backlash_half_width=summary["design"]["backlash_half_width"],
+                steady_start=scenario.check.steady_start,
+                title=f"{scenario.name}: {summary['controller']} on {scenario.plant.kind}, seed {scenario.seed} "
+                f"({summary['termination']})",
+            )
+        write_json(staging / SUMMARY_FILE, summary)  # last: a summary next to a trace means it is whole
 
     if run.termination is Termination.DIVERGED:
-        code = EXIT_DIVERGED
+        code = ExitCode.DIVERGED
     elif run.termination is Termination.INTERRUPTED:
-        code = EXIT_INTERRUPTED
+        code = interrupt_code(run.interrupt) if run.interrupt is not None else ExitCode.INTERRUPTED
     elif check and not run.checks_ok:
-        code = EXIT_ENVELOPE
+        code = ExitCode.CHECK_FAILED
+    elif summary["sink_errors"]:
+        code = ExitCode.INVALID  # results complete, recording or live stream failed
     else:
-        code = EXIT_OK
-    return RunOutcome(summary=summary, out_dir=out_dir, exit_code=code, trace=trace, sink=run.sink)
+        code = ExitCode.OK
+    return RunOutcome(summary=summary, out_dir=target, exit_code=code, trace=trace, sink=run.sink)
 
 
 def default_out_dir(scenario: Scenario) -> Path:
     """``runs/<scenario>-<controller>-seed<seed>`` under the current directory (or $MMS_TWIN_RUNS),
-    so runs of different seeds do not overwrite each other."""
+    so runs of different seeds do not overwrite each other.
+
+    The scenario's ``name`` is validated as a plain folder name (no path separators, no leading
+    dot), so the folder is always directly inside the root; checked here once more (a plugin
+    controller's ``module:attr`` name is made safe the same way).
+    """
+    import re
+
     root = Path(os.environ.get("MMS_TWIN_RUNS", "runs"))
-    return root / f"{scenario.name}-{scenario.controller}-seed{scenario.seed}"
+    label = re.sub(r"[^A-Za-z0-9_.+=-]", "_", scenario.controller)
+    folder = root / f"{scenario.name}-{label}-seed{scenario.seed}"
+    if folder.parent != root or os.path.isabs(folder.name) or folder.name.startswith("."):
+        raise ValueError(f"scenario name {scenario.name!r} would leave the output root {root}")
+    return folder
