@@ -185,6 +185,25 @@ def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
     return EXIT_OK
 
 
+def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``mms-twin sweep``: every point of a sweep file (mms_twin.run.sweep); exit 0 all ok, 3 some
+    diverged, 4 some raised, 130/143 interrupted (continue with --resume)."""
+    from mms_twin.run.sweep import run_sweep
+    from mms_twin.run.sweep_spec import load_sweep
+
+    if args.jobs is not None and args.jobs < 1:
+        return _fail(f"--jobs: must be >= 1, got {args.jobs}")
+    sweep = load_sweep(args.sweep)
+    out_dir = Path(args.out) if args.out else Path(os.environ.get("MMS_TWIN_RUNS", "runs")) / "sweeps" / sweep.name
+    outcome = run_sweep(sweep, out_dir=out_dir, jobs=args.jobs, scheduler=args.scheduler,
+                        resume=args.resume, command=_command_line(argv))
+    print(f"{sweep.name}: {len(outcome.rows)} of {len(sweep.runs)} runs in {out_dir}/ "
+          f"({outcome.reused} reused, {outcome.ran} run now): {outcome.count('ok')} ok, "
+          f"{outcome.count('diverged')} diverged, {outcome.count('error')} failed")
+    print(f"results in {out_dir}/: results.parquet, sweep.json, comparison.md, *.png, runs/<run_id>/")
+    return outcome.exit_code
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mms-twin",
@@ -241,6 +260,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per measurement")
     p.add_argument("--controller", default="proposed", help="controller for the closed-loop figures")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("sweep", help="run a scenario over a grid / Monte Carlo of its keys, controllers and seeds")
+    p.add_argument("sweep", help="sweep .toml (scenarios/sweeps/)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/sweeps/<sweep>)")
+    p.add_argument("--jobs", type=int, metavar="N", help="local worker processes (default: cores)")
+    p.add_argument("--scheduler", metavar="ADDR", help="Dask scheduler address (tcp://host:8786), to run on a cluster")
+    p.add_argument("--resume", action="store_true", help="continue the sweep in DIR: only the missing runs are done")
+    p.set_defaults(func=_cmd_sweep)
     return parser
 
 

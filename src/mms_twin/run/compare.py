@@ -1,7 +1,8 @@
 """Run one scenario per controller (and per seed) and write the comparison (``mms-twin compare``).
 
 Runs are independent processes (MuJoCo objects do not pickle, so each worker builds its own
-from the resolved scenario), or tasks on a Dask cluster when a scheduler address is given. Every
+from the resolved scenario), or tasks on a Dask cluster when a scheduler address is given
+(:mod:`mms_twin.run.executor`, shared with ``mms-twin sweep``). Every
 controller sees the same seeds, hence the same noise and disturbance realisations. With several
 seeds (``seed, seed + 1, ...`` from the scenario's master seed) the table shows the mean of each
 metric and ``comparison_seeds.json`` keeps every run's metrics.
@@ -9,7 +10,6 @@ metric and ``comparison_seeds.json`` keeps every run's metrics.
 
 from __future__ import annotations
 
-import concurrent.futures
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -19,6 +19,7 @@ import numpy as np
 
 from mms_twin.io.report import write_comparison
 from mms_twin.io.results import read_trace, write_json
+from mms_twin.run.executor import WorkerLost, map_unordered
 from mms_twin.run.runner import run_scenario
 from mms_twin.run.scenario import Scenario, parse_scenario
 
@@ -80,25 +81,12 @@ def compare(
         log(f"  {label}: {summary['termination']}, rms {summary['metrics']['rms_error']:.3g} rad "
             f"({len(summaries)}/{len(runs)})")
 
-    if scheduler:
-        try:
-            from dask.distributed import Client
-        except ImportError:
-            raise RuntimeError("--scheduler needs Dask: pip install 'dask[distributed]'") from None
-        with Client(scheduler) as client:
-            futures = {key: client.submit(_run_one, data, *key, d, pure=False) for key, d in runs.items()}
-            for key, fut in futures.items():
-                done(key, fut.result())
-    else:
-        jobs = jobs or min(len(runs), os.cpu_count() or 1)
-        if jobs <= 1:
-            for key, d in runs.items():
-                done(key, _run_one(data, *key, d))
-        else:
-            with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
-                futures = {pool.submit(_run_one, data, *key, d): key for key, d in runs.items()}
-                for fut in concurrent.futures.as_completed(futures):
-                    done(futures[fut], fut.result())
+    tasks = {key: (data, *key, d) for key, d in runs.items()}
+    jobs = jobs or min(len(runs), os.cpu_count() or 1)
+    for key, summary in map_unordered(_run_one, tasks, jobs=jobs, scheduler=scheduler):
+        if isinstance(summary, WorkerLost):
+            raise RuntimeError(f"{key[0]} seed {key[1]}: {summary.message}")
+        done(key, summary)
 
     first = seed_list[0]
     results = {

@@ -14,6 +14,7 @@ A ``summary.json`` written by ``mms-twin run`` holds the resolved scenario under
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import tomllib
@@ -35,6 +36,13 @@ from mms_twin.run.faults import FaultSpec
 from mms_twin.run.reference import ReferenceSpec
 
 _MODEL = ConfigDict(extra="forbid", frozen=True)
+
+
+@functools.cache
+def _params_adapter(name: str) -> pydantic.TypeAdapter[Any]:
+    """The validator of controller ``name``'s parameter table, built once per process (building
+    one costs ~10 ms, a noticeable share of a short run in a sweep)."""
+    return pydantic.TypeAdapter(params_type(name))
 
 
 class ScenarioError(ValueError):
@@ -175,7 +183,7 @@ class Scenario(BaseModel):
                     f"unknown controller table {name!r}; expected one of {', '.join(CONTROLLER_NAMES)}"
                 )
             try:
-                pydantic.TypeAdapter(params_type(name)).validate_python(table)
+                _params_adapter(name).validate_python(table)
             except pydantic.ValidationError as err:
                 first = err.errors()[0]
                 loc = ".".join(str(p) for p in (name, *first["loc"]))
@@ -206,7 +214,7 @@ class Scenario(BaseModel):
     def controller_params(self, name: str | None = None) -> object:
         """The validated parameter dataclass of controller ``name`` (default: the scenario's)."""
         name = name or self.controller
-        return pydantic.TypeAdapter(params_type(name)).validate_python(self.controllers.get(name, {}))
+        return _params_adapter(name).validate_python(self.controllers.get(name, {}))
 
     def with_controller(self, name: str) -> Scenario:
         """The same scenario run by another controller (its table in ``controllers`` applies)."""

@@ -1,0 +1,141 @@
+"""Where independent runs execute: in this process, in local worker processes, or on Dask.
+
+``mms-twin compare`` and ``mms-twin sweep`` hand :func:`map_unordered` a picklable function and
+one argument tuple per task; results come back as each task finishes. MuJoCo objects do not
+pickle, so a task's arguments are plain data (a resolved scenario dict) and each worker builds
+its own model; only those dicts and the results (summaries, result rows) travel.
+
+- ``jobs <= 1`` and no scheduler: the tasks run here, one after another.
+- ``jobs > 1``: a :class:`concurrent.futures.ProcessPoolExecutor` of ``jobs`` *spawned* workers
+  (no fork of a parent that may hold MuJoCo or thread state). Workers ignore SIGINT, so Ctrl-C
+  reaches only the parent, which then ends them. If a worker dies (killed, out of memory) the
+  pool is rebuilt and the unfinished tasks are submitted again, up to ``max_restarts`` times;
+  after that each of them is reported as a :class:`WorkerLost`.
+- ``scheduler``: tasks on an existing Dask distributed cluster (``pip install
+  'mms-twin[cluster]'``), whose workers need mms-twin installed. Dask itself resubmits the task
+  of a lost worker; a task that kills workers repeatedly comes back as :class:`WorkerLost`.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import multiprocessing
+import signal
+from collections.abc import Callable, Hashable, Iterator, Mapping
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
+
+__all__ = ["WorkerLost", "map_unordered"]
+
+
+@dataclasses.dataclass(frozen=True)
+class WorkerLost:
+    """The result of a task whose worker died before it returned; ``message`` says how."""
+
+    message: str
+
+
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _end_workers(pool: concurrent.futures.ProcessPoolExecutor) -> None:
+    """Terminate the pool's worker processes (shutdown alone waits for running tasks)."""
+    for proc in list(getattr(pool, "_processes", {}).values()):  # no public API for this
+        if proc.is_alive():
+            proc.terminate()
+    pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _local_pool(
+    fn: Callable[..., Any], tasks: Mapping[Hashable, tuple[Any, ...]], jobs: int, max_restarts: int
+) -> Iterator[tuple[Hashable, Any]]:
+    pending = dict(tasks)
+    restarts = 0
+    context = multiprocessing.get_context("spawn")
+    while pending:
+        pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=min(jobs, len(pending)), mp_context=context, initializer=_ignore_sigint
+        )
+        broken = False
+        try:
+            futures = {pool.submit(fn, *args): key for key, args in pending.items()}
+            for fut in concurrent.futures.as_completed(futures):
+                key = futures[fut]
+                try:
+                    result = fut.result()
+                except BrokenProcessPool:
+                    broken = True
+                    continue
+                del pending[key]
+                yield key, result
+        except BaseException:
+            _end_workers(pool)
+            raise
+        pool.shutdown(wait=True, cancel_futures=True)
+        if broken and pending:
+            restarts += 1
+            if restarts > max_restarts:
+                for key in list(pending):
+                    del pending[key]
+                    yield key, WorkerLost(
+                        f"a worker process died {restarts} times while this run was pending "
+                        "(killed or out of memory)"
+                    )
+
+
+def _dask(
+    fn: Callable[..., Any], tasks: Mapping[Hashable, tuple[Any, ...]], scheduler: str
+) -> Iterator[tuple[Hashable, Any]]:
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError:
+        raise RuntimeError("--scheduler needs Dask: pip install 'mms-twin[cluster]'") from None
+    with Client(scheduler) as client:
+        futures = {client.submit(fn, *args, pure=False): key for key, args in tasks.items()}
+        try:
+            for fut in as_completed(futures):
+                key = futures[fut]
+                try:
+                    result = fut.result()
+                except Exception as err:  # KilledWorker and the like; task errors are results
+                    result = WorkerLost(f"the Dask task failed: {type(err).__name__}: {err}")
+                yield key, result
+        except BaseException:
+            client.cancel(list(futures))
+            raise
+
+
+def map_unordered(
+    fn: Callable[..., Any],
+    tasks: Mapping[Hashable, tuple[Any, ...]],
+    *,
+    jobs: int | None = None,
+    scheduler: str | None = None,
+    max_restarts: int = 3,
+) -> Iterator[tuple[Hashable, Any]]:
+    """Run ``fn(*args)`` for every ``key -> args`` of ``tasks``; yield ``(key, result)`` as each
+    finishes (any order), ``result`` a :class:`WorkerLost` when no worker survived the task.
+
+    Parameters
+    ----------
+    fn : callable
+        A module-level (picklable) function; exceptions it raises propagate, so a task that must
+        not stop the others catches its own errors and returns them.
+    tasks : mapping
+        Key -> positional arguments (plain picklable data).
+    jobs : int, optional
+        Local worker processes; ``None`` or ``<= 1`` runs the tasks in this process.
+    scheduler : str, optional
+        A Dask scheduler address (``tcp://host:8786``); overrides ``jobs``.
+    max_restarts : int
+        How often a local pool whose worker died is rebuilt before the pending tasks are given up.
+    """
+    if scheduler:
+        yield from _dask(fn, tasks, scheduler)
+    elif jobs is None or jobs <= 1:
+        for key, args in tasks.items():
+            yield key, fn(*args)
+    else:
+        yield from _local_pool(fn, tasks, jobs, max_restarts)
