@@ -244,6 +244,7 @@ def run_sweep(
                     result = _lost(rid, result)
                 if result["status"] == "interrupted":  # Ctrl-C reached a run in this process
                     raise KeyboardInterrupt
+                (out / "runs" / rid).mkdir(exist_ok=True)  # absent if the run raised early
                 write_json(out / "runs" / rid / "row.json", result)
                 results[rid] = result
                 progress.update(result["status"])
