@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
+import functools
 import json
 import math
 import os
@@ -186,6 +187,7 @@ def read_summary(path: str | os.PathLike[str]) -> dict[str, Any]:
         return json.load(fh)
 
 
+@functools.cache  # a metadata lookup costs ~10 ms, paid per run in a sweep otherwise
 def _package_version() -> str:
     try:
         return metadata.version("mms-twin")
