@@ -227,7 +227,7 @@ def _wait_rows(out: Path, n: int, proc: subprocess.Popen, timeout: float = 120.0
     return rows
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, signal.SIGTERM])
 def test_an_interrupted_sweep_resumes_with_only_the_missing_runs(tmp_path, sig):
     text = SWEEP.replace("[0.1, 0.2]", "[0.1, 0.15, 0.2]")
     base = BASE.replace('kind = "lumped"', 'kind = "twin"').replace("duration = 0.3", "duration = 0.5")
@@ -238,10 +238,10 @@ def test_an_interrupted_sweep_resumes_with_only_the_missing_runs(tmp_path, sig):
     assert first and proc.poll() is None, proc.communicate()
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == (-signal.SIGKILL if sig == signal.SIGKILL else 130), err
+    assert proc.returncode == {signal.SIGKILL: -9, signal.SIGINT: 130, signal.SIGTERM: 143}[sig], err
     kept = {p.parent.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*/row.json")}
     assert 1 <= len(kept) < 12
-    if sig == signal.SIGINT:  # the partial table is written on the way out
+    if sig != signal.SIGKILL:  # the partial table is written on the way out
         assert len(pq.read_table(out / "results.parquet")) == len(kept)
     outcome = quiet_run(load_sweep(path), out, jobs=1, resume=True)
     assert outcome.reused == len(kept) and outcome.ran == 12 - len(kept) and len(outcome.rows) == 12
@@ -310,3 +310,23 @@ def test_the_progress_bar_counts_runs_and_estimates_the_time_left():
     for _ in range(20):
         quiet.update("ok")
     assert len(plain.getvalue().splitlines()) == 10 and "\r" not in plain.getvalue()
+
+
+def test_a_two_axis_sweep_gets_heatmaps_per_controller_and_a_one_axis_sweep_lines(tmp_path):
+    from mms_twin.io.sweep_report import write_sweep_report
+
+    rows = [{"run_id": f"{a}{b}{c}{k}", "a": a, "b": b, "controller": c, "seed": k,
+             "status": "ok" if (a, b) != (2, 20) else "diverged", "metric:rms_error": a * b * 1e-5 * (1 + k)}
+            for a in (1, 2) for b in (10, 20) for c in ("pid", "proposed") for k in (0, 1)]
+    (tmp_path / "two").mkdir()
+    paths = write_sweep_report(tmp_path / "two", rows, axes=["a", "b"], controllers=["pid", "proposed"],
+                               metrics=["rms_error"], title="t", n_seeds=2, command="CMD")
+    assert paths["rms_error_heatmap"].stat().st_size > 0
+    md = (tmp_path / "two" / "comparison.md").read_text()
+    assert "| 1 | 10 | 0.15 | 0.15 |" in md  # mean over two seeds, in mrad
+    assert "| 2 | 20 | div | div |" in md and "CMD" in md
+    one = [r for r in rows if r["b"] == 10]
+    (tmp_path / "one").mkdir()
+    paths = write_sweep_report(tmp_path / "one", one, axes=["a"], controllers=["pid", "proposed"],
+                               metrics=["rms_error"], title="t", n_seeds=2, command="CMD")
+    assert paths["rms_error"].stat().st_size > 0
