@@ -32,7 +32,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -238,8 +238,8 @@ def run_sweep(
     progress = SweepProgress(len(todo), stream=progress_stream if progress_stream is not None else sys.stderr)
     exit_code = EXIT_OK
     try:
-        with _sigterm_raises():
-            for rid, result in map_unordered(_run_task, todo, jobs=jobs, scheduler=scheduler):
+        with _sigterm_raises(), closing(map_unordered(_run_task, todo, jobs=jobs, scheduler=scheduler)) as done:
+            for rid, result in done:  # closing: an interrupt anywhere here ends the workers
                 if isinstance(result, WorkerLost):
                     result = _lost(rid, result)
                 if result["status"] == "interrupted":  # Ctrl-C reached a run in this process
