@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from mms_twin.io.results import write_json
-from mms_twin.io.study import CLAIMS, claim_ratios, write_study
+from mms_twin.io.study import CLAIMS, claim_holds, claim_ratios, write_study
 from mms_twin.io.sweep_report import write_results_table
 
 AXIS = "plant.geometry.circular_backlash"
@@ -64,6 +64,14 @@ def test_claim_ratios_follow_the_rows():
     broken = [{**row, "status": "diverged"} if row["controller"] == "dsc-fof" else row for row in rows]
     assert claim_ratios(chd, broken, AXIS)[2e-3]["ratio"] is None
     assert "dsc-fof" in claim_ratios(chd, broken, AXIS)[2e-3]["note"]
+    assert claim_holds(chd, claim_ratios(chd, broken, AXIS)[2e-3]) is None
+    # proposed best on the completed seed, but it diverged on the other: the claim fails there
+    one_down = [{**row, "status": "diverged"} if (row["controller"], row["seed_index"]) == ("proposed", 1)
+                else row for row in rows]
+    point = claim_ratios(best, one_down, AXIS)[0.5e-3]
+    assert point["ratio"] < 1 and point["paired"] == 1 and point["failed"] == 1
+    assert claim_holds(best, point) is False
+    assert claim_holds(best, b[0.5e-3]) is True
 
 
 def test_results_md_states_coverage_and_where_each_claim_holds(tmp_path):

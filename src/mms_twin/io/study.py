@@ -121,43 +121,75 @@ def _values(row: Mapping[str, Any], metric: str, axes: Sequence[str]) -> float |
 
 def claim_ratios(claim: Claim, rows: Sequence[Mapping[str, Any]], axis: str
                  ) -> dict[Any, dict[str, Any]]:
-    """Axis value -> ``ratio`` (of the means over completed seeds; None if undefined),
-    ``seed_ratios`` (per seed index with both sides completed), ``note`` (why undefined)."""
+    """Axis value -> the claim's ratio there.
+
+    Both sides are averaged over the same seeds, those where both runs completed: ``ratio`` is
+    mean(numerator) / mean(denominator) over them (None if there are none, or the denominator
+    is 0; ``note`` says why), ``seed_ratios`` the per-seed ratios, ``paired``/``seeds`` how many
+    seeds entered / exist, ``against`` the denominator's controller (for "best": the other
+    controller with the lowest mean), and ``failed`` how many seeds the numerator did not
+    complete although the denominator did (then the claim does not hold there).
+    """
     by_point: dict[Any, dict[str, dict[int, float | None]]] = {}
     for row in rows:
         by_point.setdefault(row[axis], {}).setdefault(row["controller"], {})[row["seed_index"]] = (
             _values(row, claim.metric, [axis]))
     out = {}
     for x, per in sorted(by_point.items()):
-        def mean(c: str) -> float | None:
-            vals = [v for v in per.get(c, {}).values() if v is not None]
-            return float(np.mean(vals)) if vals else None
+        num_runs = per.get(claim.numerator, {})
 
-        num = mean(claim.numerator)
+        def paired(other: str) -> tuple[list[int], int]:
+            den_runs = per.get(other, {})
+            both = [k for k, v in num_runs.items() if v is not None and den_runs.get(k) is not None]
+            failed = sum(1 for k, v in num_runs.items() if v is None and den_runs.get(k) is not None)
+            return both, failed
+
+        def mean(c: str, seeds: Sequence[int]) -> float:
+            return float(np.mean([per[c][k] for k in seeds]))
+
         if claim.denominator is None:
-            others = {c: mean(c) for c in per if c != claim.numerator}
-            others = {c: v for c, v in others.items() if v is not None}
-            den_name = min(others, key=others.get) if others else None
-            den = others.get(den_name) if den_name else None
+            candidates = {c: paired(c) for c in per if c != claim.numerator}
+            means = {c: mean(c, ks) for c, (ks, _) in candidates.items() if ks}
+            den_name = min(means, key=means.get) if means else None
         else:
-            den_name, den = claim.denominator, mean(claim.denominator)
+            den_name = claim.denominator
+        seeds, failed = paired(den_name) if den_name is not None else ([], 0)
+        num = mean(claim.numerator, seeds) if seeds else None
+        den = mean(den_name, seeds) if seeds else None
         note = ""
-        if num is None:
-            note = f"`{claim.numerator}` did not complete"
-        elif den is None:
-            note = f"`{den_name or 'the others'}` did not complete"
+        if not seeds:
+            note = (f"`{claim.numerator}` did not complete" if not any(v is not None for v in num_runs.values())
+                    else f"`{den_name or 'the others'}` did not complete")
         elif den == 0:
             note = f"`{den_name}` is 0"
-        ratio = num / den if not note else None
-        seed_ratios = []
-        if den_name is not None:
-            for k, v in per.get(claim.numerator, {}).items():
-                d = per.get(den_name, {}).get(k)
-                if v is not None and d:
-                    seed_ratios.append(v / d)
-        out[x] = {"ratio": ratio, "seed_ratios": seed_ratios, "note": note, "against": den_name,
-                  "numerator": num, "denominator": den}
+        out[x] = {
+            "ratio": num / den if not note else None,
+            "seed_ratios": [per[claim.numerator][k] / per[den_name][k] for k in seeds if per[den_name][k]],
+            "note": note, "against": den_name, "numerator": num, "denominator": den,
+            "paired": len(seeds), "seeds": len(num_runs), "failed": failed,
+        }
     return out
+
+
+def claim_holds(claim: Claim, point: Mapping[str, Any]) -> bool | None:
+    """True/False where the claim holds or not at a point of :func:`claim_ratios`; None without
+    a ratio. A numerator that did not complete where its comparison did fails the claim."""
+    if point["ratio"] is None:
+        return False if point["failed"] else None
+    return claim.holds(point["ratio"]) and not point["failed"]
+
+
+def _fmt_ratio(claim: Claim, point: Mapping[str, Any]) -> str:
+    r = point["ratio"]
+    text = "–" if r is None else f"{r:.4g}"
+    extra = []
+    if claim.denominator is None and point["against"]:
+        extra.append(f"vs `{point['against']}`")
+    if point["paired"] < point["seeds"]:
+        extra.append(f"{point['paired']} of {point['seeds']} seeds")
+    if point["failed"]:
+        extra.append(f"`{claim.numerator}` did not complete {point['failed']}×")
+    return f"{text}{', ' + ', '.join(extra) if extra else ''}"
 
 
 def _fmt_x(axis: StudyAxis, x: float) -> str:
@@ -250,7 +282,12 @@ def write_study(runs_root: str | os.PathLike[str], out: str | os.PathLike[str],
              "(their results in `runs/sweeps/<name>/`); no number here is typed by hand. Each sweep "
              "varies one axis of `scenarios/paper_sine.toml` for all five controllers on the MuJoCo twin, "
              "with the gains of paper_sine; errors are load side over the steady window t ≥ 1 s, "
-             "energies motor side.", "", "## Coverage", "",
+             "energies motor side. The sweep files shorten every run below paper_sine's duration "
+             "and use few seeds (columns duration and seeds below) so that the study fits on a shared "
+             "two-core machine; for the full study delete `duration` from their `[set]` tables and "
+             "raise `seeds`. A ratio compares the two controllers over the seeds where both runs "
+             "completed; a controller that did not complete where its comparison did fails the claim "
+             "there.", "", "## Coverage", "",
              "| sweep | axis | points | runs done / planned | ok | diverged | failed | duration (s) | seeds |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     total_done = total_planned = 0
@@ -277,9 +314,10 @@ def write_study(runs_root: str | os.PathLike[str], out: str | os.PathLike[str],
             column = sweep["axes"][0]
             data[name] = (axis, claim_ratios(claim, rows, column))
         ratios_by_claim[claim.key] = data
-        held = sum(1 for _, rs in data.values() for r in rs.values() if r["ratio"] is not None and claim.holds(r["ratio"]))
-        defined = sum(1 for _, rs in data.values() for r in rs.values() if r["ratio"] is not None)
-        undefined = sum(1 for _, rs in data.values() for r in rs.values() if r["ratio"] is None)
+        verdicts = [claim_holds(claim, r) for _, rs in data.values() for r in rs.values()]
+        held = sum(1 for v in verdicts if v is True)
+        defined = sum(1 for v in verdicts if v is not None)
+        undefined = sum(1 for v in verdicts if v is None)
         fig_name = f"claim_{claim.key}.png"
         if data:
             save_figure(_claim_figure(claim, data), img_dir / fig_name)
@@ -288,11 +326,9 @@ def write_study(runs_root: str | os.PathLike[str], out: str | os.PathLike[str],
                   + (f" ({undefined} without a ratio, a run did not complete)" if undefined else "") + ".", "",
                   "| axis | holds at (ratio) | does not hold at (ratio) | no ratio |", "|---|---|---|---|"]
         for name, (axis, rs) in data.items():
-            yes = [f"{_fmt_x(axis, x)} ({r['ratio']:.3g})" for x, r in rs.items() if r["ratio"] is not None and claim.holds(r["ratio"])]
-            no = [f"{_fmt_x(axis, x)} ({r['ratio']:.3g}"
-                  + (f", best other `{r['against']}`" if claim.denominator is None else "") + ")"
-                  for x, r in rs.items() if r["ratio"] is not None and not claim.holds(r["ratio"])]
-            none = [f"{_fmt_x(axis, x)}: {r['note']}" for x, r in rs.items() if r["ratio"] is None]
+            yes = [f"{_fmt_x(axis, x)} ({_fmt_ratio(claim, r)})" for x, r in rs.items() if claim_holds(claim, r) is True]
+            no = [f"{_fmt_x(axis, x)} ({_fmt_ratio(claim, r)})" for x, r in rs.items() if claim_holds(claim, r) is False]
+            none = [f"{_fmt_x(axis, x)}: {r['note']}" for x, r in rs.items() if claim_holds(claim, r) is None]
             lines.append(f"| {axis.label} | {', '.join(yes) or '–'} | {', '.join(no) or '–'} | {'; '.join(none) or '–'} |")
         if data:
             lines += ["", f"![{claim.title}]({rel_img}/{fig_name})"]
