@@ -206,6 +206,16 @@ def _ticks(ax: Any, axis: StudyAxis, shown: Sequence[float]) -> None:
         ax.set_xticks(list(shown), [f"{v:g}" for v in shown])
 
 
+def _log_y(ax: Any) -> None:
+    """A log y axis with plain labels at 1, 2, 5 × 10^k."""
+    from matplotlib.ticker import FormatStrFormatter, LogLocator, NullFormatter
+
+    ax.set_yscale("log")
+    ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+    ax.yaxis.set_minor_formatter(NullFormatter())
+
+
 def _claim_figure(claim: Claim, data: Mapping[str, tuple[StudyAxis, dict[Any, dict[str, Any]]]]) -> Any:
     fig = _figure(3.0 * max(len(data), 1), 3.0)
     for k, (name, (axis, ratios)) in enumerate(data.items()):
@@ -221,6 +231,9 @@ def _claim_figure(claim: Claim, data: Mapping[str, tuple[StudyAxis, dict[Any, di
         if missing:
             ax.plot(missing, [claim.threshold] * len(missing), "x", color="#d62728", ms=8)
         ax.axhline(claim.threshold, color="#444", ls="--", lw=1)
+        positive = [r["ratio"] for r in ratios.values() if r["ratio"]]
+        if positive and max(positive + [claim.threshold]) / min(positive + [claim.threshold]) >= 10:
+            _log_y(ax)
         _ticks(ax, axis, [axis.show(x) for x in ratios])
         ax.set_xlabel(f"{axis.label} ({axis.unit})", fontsize=8)
         if k == 0:
@@ -252,12 +265,7 @@ def _overview_figure(metric: str, label: str, scale: float,
             ax.fill_between(xs, [min(pts[x]) for x in xs], [max(pts[x]) for x in xs],
                             color=colors[j % len(colors)], alpha=0.15, lw=0)
         _ticks(ax, axis, sorted({axis.show(r[column]) for r in rows}))
-        ax.set_yscale("log")
-        from matplotlib.ticker import FormatStrFormatter, LogLocator, NullFormatter
-
-        ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
-        ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
-        ax.yaxis.set_minor_formatter(NullFormatter())
+        _log_y(ax)
         ax.set_xlabel(f"{axis.label} ({axis.unit})", fontsize=8)
         if k == 0:
             ax.set_ylabel(label, fontsize=8)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shlex
 import statistics
 import sys
@@ -48,13 +49,17 @@ def bench(*, seconds: float = 10.0, memory_runs: int = 100, log=print) -> None:
         tmp = Path(tmp_name)
         sweep = load_sweep(_sweep_file(tmp, seconds=seconds, points=8))
         quiet = dict(log=lambda _: None, progress_stream=open(os.devnull, "w"), report=False)
+        load_before = os.getloadavg()[0]
         # warm this process (imports, numba cache, first model build) as a CLI run would have
         _run_task("warm", sweep.runs[0].scenario, str(tmp / "warm"))
-        walls = {}
+        walls, cpu = {}, {}
         for jobs in (1, 2):
+            before = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
             start = time.perf_counter()
             outcome = run_sweep(sweep, out_dir=tmp / f"jobs{jobs}", jobs=jobs, **quiet)
             walls[jobs] = (time.perf_counter() - start, outcome.rows)
+            after = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu[jobs] = sum(a.ru_utime + a.ru_stime - b.ru_utime - b.ru_stime for a, b in zip(after, before))
         (t1, rows1), (t2, rows2) = walls[1], walls[2]
         loop1 = sum(r["wall_time_s"] for r in rows1)
         task1 = sum(r["task_time_s"] for r in rows1)
@@ -65,14 +70,18 @@ def bench(*, seconds: float = 10.0, memory_runs: int = 100, log=print) -> None:
             by_worker.setdefault(r["worker"], []).append(r["task_time_s"])
         startup = max(max(v) - statistics.median(tasks2) for v in by_worker.values())
         log(f"mms-twin sweep bench: 8 points x {seconds:g} s simulated (paper_sine, proposed), "
-            f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end")
+            f"{os.cpu_count()} cores, load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after")
         log(f"  --jobs 1 (this process)      {t1:7.1f} s wall   ({loop1:.1f} s of closed loop)")
         log(f"  --jobs 2 (spawned workers)   {t2:7.1f} s wall   (worker start-up about {startup:.1f} s + process spawn)")
+        log(f"  CPU obtained: --jobs 1 {cpu[1] / t1:.2f} cores, --jobs 2 {cpu[2] / t2:.2f} cores "
+            f"(CPU seconds / wall seconds; below 1 and 2 the machine was busy with other work)")
         log(f"  speed-up 2 jobs / 1 job:     {t1 / t2:.2f}x")
         log(f"  speed-up without start-up:   {t1 / max(t2 - startup, 1e-9):.2f}x")
         log(f"  overhead per run beyond the simulation: {(t1 - loop1) / loop1:.1%} of the closed loop "
             f"(in the worker alone: {(task1 - loop1) / loop1:.1%})")
 
+        if memory_runs < 1:
+            return
         mem = load_sweep(_sweep_file(tmp, seconds=0.5, points=memory_runs))
         tasks = {r.run_id: (r.run_id, r.scenario, str(tmp / "mem" / r.run_id)) for r in mem.runs}
         results = [result for _, result in executor._local_pool(_run_task, tasks, 1, 0)]  # 1 worker
@@ -87,7 +96,7 @@ def bench(*, seconds: float = 10.0, memory_runs: int = 100, log=print) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mms_twin.run.sweep_bench", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="simulated seconds per run of the 8-point sweep")
-    parser.add_argument("--memory-runs", type=int, default=100, help="runs for the memory figure")
+    parser.add_argument("--memory-runs", type=int, default=100, help="runs for the memory figure (0: skip it)")
     args = parser.parse_args(argv)
     print("command: python -m mms_twin.run.sweep_bench " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:])))
     bench(seconds=args.seconds, memory_runs=args.memory_runs)
