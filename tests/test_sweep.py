@@ -330,3 +330,14 @@ def test_a_two_axis_sweep_gets_heatmaps_per_controller_and_a_one_axis_sweep_line
     paths = write_sweep_report(tmp_path / "one", one, axes=["a"], controllers=["pid", "proposed"],
                                metrics=["rms_error"], title="t", n_seeds=2, command="CMD")
     assert paths["rms_error"].stat().st_size > 0
+
+
+def test_an_unreachable_scheduler_is_exit_2_in_one_line(tmp_path, capsys):
+    pytest.importorskip("distributed")
+    path = write_sweep(tmp_path, SWEEP.replace("seeds = 2", "seeds = 1").replace("[0.1, 0.2]", "[0.1]"))
+    import dask
+
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        code = main(["sweep", str(path), "--out", str(tmp_path / "out"), "--scheduler", "tcp://127.0.0.1:9"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--scheduler tcp://127.0.0.1:9" in err and len(err.strip().splitlines()) == 1

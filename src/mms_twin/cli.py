@@ -195,8 +195,17 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
         return _fail(f"--jobs: must be >= 1, got {args.jobs}")
     sweep = load_sweep(args.sweep)
     out_dir = Path(args.out) if args.out else Path(os.environ.get("MMS_TWIN_RUNS", "runs")) / "sweeps" / sweep.name
-    outcome = run_sweep(sweep, out_dir=out_dir, jobs=args.jobs, scheduler=args.scheduler,
-                        resume=args.resume, command=_command_line(argv))
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        return _fail(f"--out: cannot create the output directory {out_dir} ({err.strerror})")
+    try:
+        outcome = run_sweep(sweep, out_dir=out_dir, jobs=args.jobs, scheduler=args.scheduler,
+                            resume=args.resume, command=_command_line(argv))
+    except (OSError, RuntimeError) as err:
+        if not args.scheduler:
+            raise
+        return _fail(f"--scheduler {args.scheduler}: {err}")  # no Dask, or no cluster there
     print(f"{sweep.name}: {len(outcome.rows)} of {len(sweep.runs)} runs in {out_dir}/ "
           f"({outcome.reused} reused, {outcome.ran} run now): {outcome.count('ok')} ok, "
           f"{outcome.count('diverged')} diverged, {outcome.count('error')} failed")
