@@ -75,6 +75,12 @@ def bench(*, seconds: float = 10.0, memory_runs: int = 100, log=print) -> None:
         log(f"  --jobs 2 (spawned workers)   {t2:7.1f} s wall   (worker start-up about {startup:.1f} s + process spawn)")
         log(f"  CPU obtained: --jobs 1 {cpu[1] / t1:.2f} cores, --jobs 2 {cpu[2] / t2:.2f} cores "
             f"(CPU seconds / wall seconds; below 1 and 2 the machine was busy with other work)")
+        log(f"  CPU seconds per run: --jobs 1 {cpu[1] / len(rows1):.2f}, --jobs 2 {cpu[2] / len(rows2):.2f} "
+            "(the difference: the second configuration's worker start-up)")
+        if Path("/proc/sys/kernel/sched_autogroup_enabled").is_file() and Path(
+                "/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1":
+            log("  note: the kernel schedules by autogroup (one CPU share per session), so on a busy "
+                "machine two workers of one sweep share the CPU one process would get")
         log(f"  speed-up 2 jobs / 1 job:     {t1 / t2:.2f}x")
         log(f"  speed-up without start-up:   {t1 / max(t2 - startup, 1e-9):.2f}x")
         log(f"  overhead per run beyond the simulation: {(t1 - loop1) / loop1:.1%} of the closed loop "
