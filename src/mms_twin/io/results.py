@@ -197,16 +197,27 @@ def _package_version() -> str:
         return __version__
 
 
+@functools.cache
+def _rerun_version() -> str:
+    """rerun-sdk's version from its metadata: importing rerun costs ~1 s, which a run that
+    records nothing (every sweep worker) need not pay."""
+    try:
+        return metadata.version("rerun-sdk")
+    except metadata.PackageNotFoundError:
+        import rerun
+
+        return rerun.__version__
+
+
 def versions() -> dict[str, str]:
     """Versions a run depends on: ``mujoco``, ``numpy``, ``rerun-sdk``, ``mms-twin``, ``python``
     (plus ``pyarrow``), for ``summary.json``."""
     import mujoco
-    import rerun
 
     return {
         "mujoco": mujoco.__version__,
         "numpy": np.__version__,
-        "rerun-sdk": rerun.__version__,
+        "rerun-sdk": _rerun_version(),
         "mms-twin": _package_version(),
         "python": platform.python_version(),
         "pyarrow": pa.__version__,
