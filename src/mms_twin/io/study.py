@@ -181,7 +181,7 @@ def claim_holds(claim: Claim, point: Mapping[str, Any]) -> bool | None:
 
 def _fmt_ratio(claim: Claim, point: Mapping[str, Any]) -> str:
     r = point["ratio"]
-    text = "–" if r is None else f"{r:.4g}"
+    text = "–" if r is None else f"{r:.4g}" if abs(r - 1.0) >= 5e-4 else f"{r:.6g}"  # 0.99996 is not 1
     extra = []
     if claim.denominator is None and point["against"]:
         extra.append(f"vs `{point['against']}`")
