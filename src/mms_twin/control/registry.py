@@ -296,6 +296,13 @@ def resolve_params(name: str, params: object | Mapping[str, object] | None) -> o
     return _validate(name, kind, params)
 
 
+@functools.cache
+def params_adapter(kind: type) -> pydantic.TypeAdapter[Any]:
+    """The pydantic validator of a ``Params`` dataclass, built once per process (building one
+    costs ~10 ms, a noticeable share of a short run in a sweep)."""
+    return pydantic.TypeAdapter(kind)
+
+
 def _validate(name: str, kind: type, params: object) -> object:
     if params is None:
         params = {}
@@ -304,7 +311,7 @@ def _validate(name: str, kind: type, params: object) -> object:
     if isinstance(params, Mapping):
         table = dict(params)
         try:
-            value = pydantic.TypeAdapter(kind).validate_python(table)
+            value = params_adapter(kind).validate_python(table)
         except pydantic.ValidationError as err:
             errors = [dict(e) for e in err.errors()]
         else:

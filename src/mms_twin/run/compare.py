@@ -1,7 +1,8 @@
 """Run one scenario per controller (and per seed) and write the comparison (``mms-twin compare``).
 
 Runs are independent processes (MuJoCo objects do not pickle, so each worker builds its own
-from the resolved scenario), or tasks on a Dask cluster when a scheduler address is given. Every
+from the resolved scenario), or tasks on a Dask cluster when a scheduler address is given
+(:mod:`mms_twin.run.executor`, shared with ``mms-twin sweep``). Every
 controller sees the same seeds, hence the same noise and disturbance realisations. With several
 seeds (``seed, seed + 1, ...`` from the scenario's master seed) the table shows the mean of each
 metric, a second table their spread (std, min, max; ``comparison_spread.json``), and
@@ -16,7 +17,6 @@ raised: the others still run), never shown as a plain row of numbers.
 
 from __future__ import annotations
 
-import concurrent.futures
 import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -29,11 +29,10 @@ from mms_twin.io.report import format_value, write_comparison
 from mms_twin.io.results import read_trace, write_json
 from mms_twin.io.run_dir import claim_output_dir
 from mms_twin.io.trace import standard_columns
+from mms_twin.run.executor import WorkerLost, map_unordered
 from mms_twin.run.runner import run_scenario
 from mms_twin.run.scenario import Scenario, parse_scenario
 
-SCHEDULER_TIMEOUT = 5.0
-"""s, how long ``--scheduler`` tries to reach the Dask scheduler."""
 
 
 def _run_one(scenario_data: dict[str, Any], controller: str, seed: int, out_dir: str,
@@ -178,7 +177,7 @@ def compare(
         Local worker processes (default: one per core, at most one per run).
     scheduler : str, optional
         A Dask scheduler address (``tcp://host:8786``) to run on a cluster instead; it must
-        answer within ``SCHEDULER_TIMEOUT`` s.
+        answer within ``mms_twin.run.executor.SCHEDULER_TIMEOUT`` s.
     force : bool, optional
         Replace an earlier comparison in ``out_dir`` (default: refuse).
 
@@ -236,51 +235,25 @@ def _compare_into(
             figure = summary["message"] or "no steady data"
         log(f"  {label}: {summary['termination']}, {figure} ({len(summaries)}/{len(runs)})")
 
-    if scheduler:
-        try:
-            from dask.distributed import Client
-        except ImportError:
-            raise InvalidInput("--scheduler needs Dask: pip install 'dask[distributed]'") from None
-        try:
-            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
-        except (OSError, ValueError, TypeError) as err:
-            reason = " ".join(str(err).split())
-            raise InvalidInput(f"--scheduler: cannot reach {scheduler} within {SCHEDULER_TIMEOUT:g} s "
-                               f"({reason})") from None
-        with client:
-            futures = {key: client.submit(_run_one, data, *key, d, commands[key], pure=False)
-                       for key, d in runs.items()}
-            for key, fut in futures.items():
-                done(key, fut.result())
-    else:
-        jobs = jobs or min(len(runs), os.cpu_count() or 1)
-        if jobs <= 1:
-            for key, d in runs.items():
-                if any(r["termination"] == "interrupted" for r in summaries.values()):
-                    # Ctrl-C stopped the previous run: the rest are not started, and say so
-                    summaries[key] = {"controller": key[0], "seed": key[1], "termination": "interrupted",
-                                      "message": "not run (the comparison was interrupted)",
-                                      "metrics": {}, "design": None}
-                    continue
-                done(key, _run_one(data, *key, d, commands[key]))
-        else:
-            with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
-                futures = {pool.submit(_run_one, data, *key, d, commands[key]): key for key, d in runs.items()}
-                try:
-                    for fut in concurrent.futures.as_completed(futures):
-                        done(futures[fut], fut.result())
-                except KeyboardInterrupt as exc:  # Ctrl-C/SIGTERM reach the workers too: keep theirs
-                    by = getattr(exc, "signal_name", "SIGINT")
-                    for fut, key in futures.items():
-                        if key in summaries:
-                            continue
-                        try:
-                            done(key, fut.result(timeout=60))
-                        except BaseException:  # noqa: BLE001 - cancelled or lost with its worker
-                            fut.cancel()
-                            summaries[key] = {"controller": key[0], "seed": key[1], "termination": "interrupted",
-                                              "message": f"not run (the comparison was interrupted, {by})",
-                                              "metrics": {}, "design": None}
+    tasks = {key: (data, *key, d, commands[key]) for key, d in runs.items()}
+    jobs = jobs or min(len(runs), os.cpu_count() or 1)
+    by = None
+    try:
+        for key, summary in map_unordered(_run_one, tasks, jobs=jobs, scheduler=scheduler):
+            if isinstance(summary, WorkerLost):
+                summary = {"controller": key[0], "seed": key[1], "termination": "errored",
+                           "message": summary.message, "metrics": {}, "design": None}
+            done(key, summary)
+            if summary["termination"] == "interrupted":  # Ctrl-C stopped this run: start no more
+                by = "SIGTERM" if "SIGTERM" in (summary.get("message") or "") else "SIGINT"
+                break
+    except KeyboardInterrupt as exc:  # Ctrl-C/SIGTERM while workers ran: keep what finished
+        by = getattr(exc, "signal_name", "SIGINT")
+    if by is not None:
+        for key in runs:
+            summaries.setdefault(key, {"controller": key[0], "seed": key[1], "termination": "interrupted",
+                                       "message": f"not run (the comparison was interrupted, {by})",
+                                       "metrics": {}, "design": None})
 
     first = seed_list[0]
     write_report(

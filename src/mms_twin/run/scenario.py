@@ -205,7 +205,7 @@ class Scenario(BaseModel):
             if kind is not None:
                 # strict: a string where a number is expected is refused, as everywhere else
                 try:
-                    pydantic.TypeAdapter(kind).validate_json(json.dumps(table), strict=True)
+                    registry.params_adapter(kind).validate_json(json.dumps(table), strict=True)
                 except pydantic.ValidationError as err:
                     first = err.errors()[0]
                     field, msg = _locate([name, *first["loc"]],
