@@ -70,11 +70,18 @@ class GearTrainSpec:
         Tooth load the contact settings must carry, N·m, motor side: the predicted tooth
         penetration at this torque must stay below 0.02·module.
     n_profile_points : int
-        Involute points per flank of each collision tooth (its convex hull is the collision
-        shape), spaced for equal chord sag; 24 keeps the sag near 1 µm (:meth:`flank_sag`),
-        below the mesh deflection at rated torque, so the mesh is linear (measured: with 12
-        points, ~5 µm sag, the static deflection has a ~6 µrad offset and T/delta varies 2x over
-        the torque range; with 24 it is proportional within ~7 %). Collision cost grows with it.
+        Involute points per flank of each collision tooth (its convex hull is the
+        collision shape), spaced for equal chord sag; 24 keeps the sag near 1 µm
+        (:meth:`flank_sag`), below the mesh deflection at rated torque, so the mesh is linear
+        (measured: with 12 points, ~5 µm sag, the static deflection has a ~6 µrad offset and
+        T/delta varies 2x over the torque range; with 24 it is proportional within ~7 %). The
+        same on the load (fewer there, at the pinion's sag, made the mesh nonlinear again:
+        docs/plant.md, "Speed levers"). Collision cost grows with it.
+    collision_root_clearance : float
+        The collision teeth stop this far (m) below the lowest point the mating tip can reach
+        (:meth:`active_profile_radius`); the root below it, which no mating tooth touches without
+        a skipped tooth, is left out of the collision shape (smaller, cheaper to collide:
+        docs/plant.md, "Speed levers").
     """
 
     __pydantic_config__ = ConfigDict(extra="forbid")
@@ -97,6 +104,7 @@ class GearTrainSpec:
     contact_margin: float = 0.0
     rated_motor_torque: float = 5.0
     n_profile_points: int = 24
+    collision_root_clearance: float = 0.5e-3
 
     def __post_init__(self) -> None:
         _positive = (
@@ -107,7 +115,8 @@ class GearTrainSpec:
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"geometry.{name} must be > 0, got {value}")
-        for name in ("motor_damping", "load_damping", "tooth_friction", "contact_margin"):
+        for name in ("motor_damping", "load_damping", "tooth_friction", "contact_margin",
+                     "collision_root_clearance"):
             value = getattr(self, name)
             if not value >= 0:
                 raise ValueError(f"geometry.{name} must be >= 0, got {value}")
@@ -319,15 +328,50 @@ class GearTrainSpec:
         upper = np.column_stack([radii * np.cos(psi), radii * np.sin(psi)])[::-1]
         return np.vstack([lower, upper])
 
-    def _flank_radii(self, side: str, n: int) -> npt.NDArray[np.float64]:
-        """``n`` flank radii spaced for equal chord sag, m.
+    def active_profile_radius(self, side: str) -> float:
+        """Lowest radius of ``side``'s flank that the mating tooth's tip reaches, m.
+
+        Where the mating tip circle crosses the line of action (Shigley §13-7): the contact point
+        lies s = a·sin(phi) - sqrt(R_a,other² - R_b,other²) from this gear's base tangent point,
+        so r = sqrt(R_b² + s²). Below it the flank never carries load at the standard centre
+        distance.
+        """
+        other = "pinion" if side == "load" else "load"
+        phi = math.radians(self.pressure_angle)
+        reach = math.sqrt(self.tip_radius(other) ** 2 - self.base_radius(other) ** 2)
+        s = self.centre_distance * math.sin(phi) - reach
+        return math.hypot(self.base_radius(side), max(s, 0.0))
+
+    def collision_start_radius(self, side: str) -> float:
+        """Lowest radius of the collision tooth, m: ``collision_root_clearance`` below
+        :meth:`active_profile_radius`, but not below the flank start (max(base, root))."""
+        return max(
+            self.flank_start_radius(side),
+            self.active_profile_radius(side) - self.collision_root_clearance,
+        )
+
+    def collision_profile(self, side: str) -> npt.NDArray[np.float64]:
+        """Outline of ``side``'s collision tooth, shape (P, 2), m, in the frame of
+        :meth:`tooth_profile`: the flanks from :meth:`collision_start_radius` to the tip with
+        ``n_profile_points`` points each, closed by a straight chord at the bottom (convex: a
+        subset of the tooth)."""
+        radii = self._flank_radii(side, self.n_profile_points, self.collision_start_radius(side))
+        psi = np.asarray(self.half_thickness_angle(side, radii))
+        lower = np.column_stack([radii * np.cos(-psi), radii * np.sin(-psi)])
+        upper = np.column_stack([radii * np.cos(psi), radii * np.sin(psi)])[::-1]
+        return np.vstack([lower, upper])
+
+    def _flank_radii(self, side: str, n: int, start: float | None = None) -> npt.NDArray[np.float64]:
+        """``n`` flank radii from ``start`` (default the flank start) to the tip, spaced for
+        equal chord sag, m.
 
         Ours: with roll angle eps (rho = r_b·eps the involute's radius of curvature), a chord
         over d_eps sags by ~ r_b·eps·d_eps²/8, so points uniform in eps^(3/2) make every chord
         sag alike; uniform radii would put the largest errors mid-flank, where contact is.
         """
         r_b = self.base_radius(side)
-        r0, r1 = self.flank_start_radius(side), self.tip_radius(side)
+        r0 = self.flank_start_radius(side) if start is None else start
+        r1 = self.tip_radius(side)
         eps0 = math.sqrt(max(r0**2 - r_b**2, 0.0)) / r_b
         eps1 = math.sqrt(r1**2 - r_b**2) / r_b
         eps = np.linspace(eps0**1.5, eps1**1.5, n) ** (2.0 / 3.0)

@@ -13,10 +13,10 @@ its load gap (see :meth:`GearTrainSpec.tooth_angles`), so the backlash coordinat
 z_i = motor_angle_i / n - load_angle is zero mid-gap and |z_i| <= alpha is the free band.
 
 Collision: every tooth is one convex mesh geom (the extruded involute outline of
-:meth:`GearTrainSpec.tooth_profile`); load teeth have contype 1 / conaffinity 2, pinion teeth
+:meth:`GearTrainSpec.collision_profile`: the tooth above the lowest point a mating tip can reach); load teeth have contype 1 / conaffinity 2, pinion teeth
 contype 2 / conaffinity 1, so pinions collide with the load gear only. Hubs and shafts are visual
 (group 1, no collision). Solver settings (docs/plant.md, "Contact settings, and why"), kept by the tests:
-PGS, implicitfast, solref time constant = contact_timeconst_factor × timestep (Newton let teeth
+PGS (20 sweeps), implicitfast, solref time constant = contact_timeconst_factor × timestep (Newton let teeth
 pass through each other in the prototype).
 """
 
@@ -40,6 +40,8 @@ LOAD_BODY = "load_gear"
 PINION_BODIES: tuple[str, ...] = tuple(f"pinion{i + 1}" for i in range(len(MOTOR_NAMES)))
 LOAD_CONTYPE, LOAD_CONAFFINITY = 1, 2
 PINION_CONTYPE, PINION_CONAFFINITY = 2, 1
+SOLVER_ITERATIONS = 20
+"""PGS sweeps per step (MuJoCo's default is 100)."""
 _STEEL = 7850.0  # kg/m^3, only for the (irrelevant to hinges) body masses
 
 
@@ -49,8 +51,9 @@ def tooth_geom_name(body: str, k: int) -> str:
 
 
 def _tooth_mesh_vertices(geometry: GearTrainSpec, side: str) -> list[float]:
-    """Extruded tooth outline, flat list of xyz (m), z = ±face_width/2."""
-    outline = geometry.tooth_profile(side)
+    """Extruded collision-tooth outline (:meth:`GearTrainSpec.collision_profile`), flat list of
+    xyz (m), z = ±face_width/2."""
+    outline = geometry.collision_profile(side)
     half = 0.5 * geometry.face_width
     verts = [(x, y, z) for z in (-half, half) for x, y in outline]
     return [float(round(c, 9)) for v in verts for c in v]
@@ -83,6 +86,10 @@ def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
     opt = spec.option
     opt.timestep = g.physics_timestep
     opt.solver = mujoco.mjtSolver.mjSOL_PGS
+    # PGS warm-starts from the last step's forces and the few tooth contacts change little per
+    # step: 20 sweeps reach the 100-sweep forces to ~1e-6 relative and cost a fifth
+    # (docs/plant.md, "Speed levers").
+    opt.iterations = SOLVER_ITERATIONS
     opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     # One contact per tooth pair: the teeth are prisms along the hinge axes, so where along the
     # face width the contact sits does not change the hinge dynamics, and fewer redundant
@@ -125,7 +132,8 @@ def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
                  material: str) -> None:
         body.add_geom(
             name=f"{body.name}_hub", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
-            size=[g.root_radius(side), 0.5 * g.face_width * 0.98, 0.0],
+            # Visual only: up to where the collision teeth start, so they sit on it.
+            size=[g.collision_start_radius(side), 0.5 * g.face_width * 0.98, 0.0],
             contype=0, conaffinity=0, group=1, material="hub", density=0.0,
         )  # fmt: skip
         for k, angle in enumerate(angles):
