@@ -90,3 +90,35 @@ def test_spec_is_frozen_and_rejects_unknown_fields() -> None:
         g.module = 0.01  # type: ignore[misc]
     with pytest.raises(TypeError):
         GearTrainSpec(modulus=0.005)  # type: ignore[call-arg]
+
+
+def test_collision_tooth_is_the_tooth_above_the_active_profile() -> None:
+    g = GearTrainSpec()
+    for side in ("load", "pinion"):
+        p = g.collision_profile(side)
+        r = np.hypot(p[:, 0], p[:, 1])
+        start = g.collision_start_radius(side)
+        assert r.max() == pytest.approx(g.tip_radius(side))
+        assert r.min() == pytest.approx(start)
+        # Below the lowest point a mating tip reaches, by the clearance (or down to the base).
+        assert start <= g.active_profile_radius(side) - min(
+            g.collision_root_clearance, g.active_profile_radius(side) - g.flank_start_radius(side)
+        ) + 1e-12
+        assert g.root_radius(side) <= start
+        # Convex, and inside the full tooth: |angle| <= its half-thickness at every radius.
+        edges = np.roll(p, -1, axis=0) - p
+        nxt = np.roll(edges, -1, axis=0)
+        assert np.all(edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0] >= -1e-15)
+        half = np.asarray(g.half_thickness_angle(side, r))
+        assert np.all(np.abs(np.arctan2(p[:, 1], p[:, 0])) <= half + 1e-12)
+
+
+def test_active_profile_radius_is_where_the_mating_tip_meets_the_line_of_action() -> None:
+    g = GearTrainSpec()
+    phi = math.radians(g.pressure_angle)
+    for side, other in (("load", "pinion"), ("pinion", "load")):
+        # The point at distance s from this gear's base tangent point along the line of action
+        # is at distance (a sin phi - s) from the other's: there the other's radius is its tip.
+        s = math.sqrt(g.active_profile_radius(side) ** 2 - g.base_radius(side) ** 2)
+        r_other = math.hypot(g.base_radius(other), g.centre_distance * math.sin(phi) - s)
+        assert r_other == pytest.approx(g.tip_radius(other))

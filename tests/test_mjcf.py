@@ -119,3 +119,43 @@ def test_geometry_changes_reach_the_model() -> None:
     assert full[load, load] == pytest.approx(2.0)
     assert full[motor, motor] == pytest.approx(g.motor_inertia)
     assert full[load, motor] == 0.0
+
+
+def test_tooth_contacts_stay_above_the_cut_root_of_the_collision_teeth() -> None:
+    """The collision teeth leave out the root below the lowest point a mating tip reaches
+    (GearTrainSpec.collision_profile); under a reversing drive that turns the load through many
+    pitches every contact lies on the kept flanks, well above the cut."""
+    from mms_twin.plant.mjcf import LOAD_BODY as load_body
+
+    g = GearTrainSpec()
+    m = build_model(g)
+    d = mujoco.MjData(m)
+    pinion_body = {m.body(b).id: i for i, b in enumerate(PINION_BODIES)}
+    lowest = {"load": np.inf, "pinion": np.inf}
+    seen = 0
+    for k in range(1200):  # 0.6 s: the load turns through several pitches both ways
+        d.ctrl[:] = 2.5 if (k // 300) % 2 == 0 else -2.5
+        mujoco.mj_step(m, d)
+        for c in d.contact[: d.ncon] if d.ncon else []:
+            seen += 1
+            for geom in (c.geom1, c.geom2):
+                body = int(m.geom_bodyid[geom])
+                centre = d.xpos[body]
+                r = float(np.hypot(*(c.pos[:2] - centre[:2])))
+                side = "load" if body == m.body(load_body).id else "pinion"
+                assert side == "load" or body in pinion_body
+                lowest[side] = min(lowest[side], r)
+    assert seen > 100
+    for side in ("load", "pinion"):
+        cut = g.collision_start_radius(side)
+        assert lowest[side] > cut + 0.5 * (g.active_profile_radius(side) - cut), side
+
+
+def test_baseline_model_is_the_frozen_pre_speed_work_default() -> None:
+    from mms_twin.plant.mjcf import baseline_model
+
+    m = baseline_model()
+    assert m.opt.timestep == pytest.approx(0.5e-3) and m.opt.iterations == 100
+    for name in (LOAD_NAME, *MOTOR_NAMES):
+        assert m.joint(name).type == mujoco.mjtJoint.mjJNT_HINGE
+        assert name == LOAD_NAME or m.actuator(name).trntype == mujoco.mjtTrn.mjTRN_JOINT

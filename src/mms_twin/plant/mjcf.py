@@ -205,6 +205,20 @@ def to_xml(geometry: GearTrainSpec | None = None) -> str:
     return header + spec.to_xml()
 
 
+BASELINE_MODEL_RESOURCE = "data/mms4_baseline.xml"
+"""Today's default model before the speed work (issue 15), kept inside the package so
+``mms-twin bench`` can time it against the current default side by side (docs/plant.md,
+"Speed levers"). Frozen: never regenerated."""
+
+
+def baseline_model() -> mujoco.MjModel:
+    """Compile the frozen pre-speed-work default model (:data:`BASELINE_MODEL_RESOURCE`)."""
+    from importlib.resources import files
+
+    xml = files("mms_twin.plant").joinpath(BASELINE_MODEL_RESOURCE).read_text()
+    return mujoco.MjModel.from_xml_string(xml)
+
+
 @functools.cache
 def default_xml() -> str:
     """Cached :func:`to_xml` of the default rig."""

@@ -108,25 +108,32 @@ def check(geometry: GearTrainSpec | None = None, *, seconds: float = 0.2) -> str
 
 
 def bare_physics_rate(
-    geometry: GearTrainSpec | None = None, *, seconds: float = 2.0, torque: float = 2.5
+    geometry: GearTrainSpec | None = None,
+    *,
+    seconds: float = 2.0,
+    torque: float = 2.5,
+    model: mujoco.MjModel | None = None,
 ) -> dict[str, float]:
     """Bare ``mj_step`` rate of the twin under reversing drive (no Python per step).
 
     Four motors, square-wave torque ±``torque`` N·m at 1, 3.3, 8.7 and 20 Hz, applied in 1 ms
-    blocks of ``mj_step(nstep=...)`` so the Python overhead is negligible. Returns
-    ``{"steps_per_second", "real_time_factor", "physics_timestep", "seconds", "mean_contacts"}``.
+    blocks of ``mj_step(nstep=...)`` so the Python overhead is negligible. ``model`` (a compiled
+    gear train with the contract's names, e.g. :func:`mms_twin.plant.mjcf.baseline_model`)
+    replaces the one built from ``geometry``. Returns ``{"steps_per_second",
+    "real_time_factor", "physics_timestep", "seconds", "mean_contacts"}``.
     """
-    g = GearTrainSpec() if geometry is None else geometry
-    model = build_model(g)
+    if model is None:
+        model = build_model(GearTrainSpec() if geometry is None else geometry)
+    dt = float(model.opt.timestep)
     data = mujoco.MjData(model)
     act = np.array([model.actuator(n).id for n in MOTOR_NAMES])
     freqs = np.array([1.0, 3.3, 8.7, 20.0])
-    block = max(1, round(1e-3 / g.physics_timestep))
-    n_blocks = max(1, round(seconds / (block * g.physics_timestep)))
+    block = max(1, round(1e-3 / dt))
+    n_blocks = max(1, round(seconds / (block * dt)))
     contacts = 0
     elapsed = 0.0
     for k in range(n_blocks):
-        t = k * block * g.physics_timestep
+        t = k * block * dt
         data.ctrl[act] = torque * np.sign(np.sin(2 * math.pi * freqs * t + np.arange(4) * 0.7) + 1e-12)
         start = time.perf_counter()
         mujoco.mj_step(model, data, nstep=block)
@@ -135,8 +142,8 @@ def bare_physics_rate(
     steps = n_blocks * block
     return {
         "steps_per_second": steps / elapsed,
-        "real_time_factor": steps * g.physics_timestep / elapsed,
-        "physics_timestep": g.physics_timestep,
-        "seconds": steps * g.physics_timestep,
+        "real_time_factor": steps * dt / elapsed,
+        "physics_timestep": dt,
+        "seconds": steps * dt,
         "mean_contacts": contacts / n_blocks,
     }

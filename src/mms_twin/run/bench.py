@@ -70,6 +70,7 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     """Measure and format the figures (one run, same process, same load)."""
     from mms_twin.control.bench import tick_cost
     from mms_twin.io.rerun_sink import RerunSink
+    from mms_twin.plant.mjcf import baseline_model, build_model
     from mms_twin.plant.model_tools import bare_physics_rate
 
     scenario = _scenario(seconds, controller)
@@ -77,8 +78,13 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     geometry = scenario.plant.geometry
     substeps = int(round(period / geometry.physics_timestep))
 
-    bare = max((bare_physics_rate(geometry, seconds=seconds) for _ in range(REPEATS)),
-               key=lambda r: r["steps_per_second"])
+    # Today's model against the one before the speed work (issue 15), the same drive, runs
+    # interleaved so both see the same machine load; best of REPEATS each.
+    current, before = build_model(geometry), baseline_model()
+    runs = [(bare_physics_rate(model=current, seconds=seconds),
+             bare_physics_rate(model=before, seconds=seconds)) for _ in range(REPEATS)]
+    bare = max((r[0] for r in runs), key=lambda r: r["real_time_factor"])
+    bare_before = max((r[1] for r in runs), key=lambda r: r["real_time_factor"])
     bare_period = substeps / bare["steps_per_second"]
     twin_period = _open_loop_period(scenario)
     closed_period, result = _closed_loop_period(scenario)
@@ -98,6 +104,8 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     lumped_closed, _ = _closed_loop_period(lumped)
 
     rows = [
+        ("bare mj_step, model before issue 15", f"{bare_before['steps_per_second']:,.0f} steps/s",
+         f"{bare_before['real_time_factor']:.2f}x real time ({bare_before['physics_timestep'] * 1e3:g} ms)"),
         ("bare mj_step", f"{bare['steps_per_second']:,.0f} steps/s", f"{bare['real_time_factor']:.2f}x real time"),
         ("twin plant, open loop", f"{twin_period * 1e6:.0f} us/period", f"{period / twin_period:.2f}x real time"),
         (f"closed loop twin + {controller}", f"{closed_period * 1e6:.0f} us/tick", f"{period / closed_period:.2f}x real time"),
@@ -115,8 +123,87 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     lines += [f"  {a:<{width}}  {b:>18}  {c}" for a, b, c in rows]
     lines += [
         "ratios (the figures to compare between versions; absolute times vary with machine load):",
+        f"  bare physics, now / before issue 15 (simulated s per wall s): "
+        f"{bare['real_time_factor'] / bare_before['real_time_factor']:.2f}",
         f"  closed loop / bare physics per control period: {closed_period / bare_period:.2f}",
         f"  closed loop / twin plant alone:                {closed_period / twin_period:.2f}",
         f"  {controller} tick / twin physics period:        {ctrl_tick / twin_period:.3f}",
     ]
     return "\n".join(lines)
+
+
+# -- many twins at once: mujoco.batch against separate processes (docs/plant.md, "Many twins") --
+_BANK_GAINS = (40.0, 4.0)  # N·m/rad, N·m·s/rad, motor side per motor: a stiff PD on the load angle
+
+
+def _bank_torques(t: float, load_angle: np.ndarray, load_velocity: np.ndarray,
+                  phase: np.ndarray, limit: float) -> np.ndarray:
+    """One vectorised controller bank: every simulation tracks 0.5·sin(pi t/2 + phase) rad with
+    the same PD law, all four motors the same torque, shape (nsim,) in -> (nsim,) N·m out."""
+    kp, kd = _BANK_GAINS
+    ref = 0.5 * np.sin(0.5 * np.pi * t + phase)
+    ref_v = 0.25 * np.pi * np.cos(0.5 * np.pi * t + phase)
+    return np.clip(kp * (ref - load_angle) + kd * (ref_v - load_velocity), -limit, limit)
+
+
+def _process_job(args: tuple[str, float, float, int, float]) -> tuple[np.ndarray, float]:
+    """One simulation in its own process (the pool's worker): the bank on one row, mj_step."""
+    import mujoco
+
+    xml, seconds, period, substeps, phase = args
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    load = int(model.jnt_qposadr[model.joint("load").id])
+    load_v = int(model.jnt_dofadr[model.joint("load").id])
+    ph = np.array([phase])
+    start = time.perf_counter()
+    for k in range(round(seconds / period)):
+        u = _bank_torques(k * period, data.qpos[load:load + 1], data.qvel[load_v:load_v + 1], ph, 5.0)
+        data.ctrl[:] = u[0]
+        mujoco.mj_step(model, data, nstep=substeps)
+    return data.qpos.copy(), time.perf_counter() - start
+
+
+def batch_throughput(nsim: int, *, seconds: float = 0.5, workers: int = 2) -> dict[str, float]:
+    """Simulated seconds per wall second for ``nsim`` twins of the default model under one
+    vectorised controller bank: one :class:`mujoco.batch.Batch` on ``workers`` threads against a
+    pool of ``workers`` processes running one simulation each (warm pool: start-up excluded).
+    Also reports whether every batch row equals its single-process run bit for bit."""
+    import concurrent.futures
+    import multiprocessing
+
+    import mujoco
+    import mujoco.batch
+
+    from mms_twin.plant.mjcf import default_xml
+
+    xml = default_xml()
+    model = mujoco.MjModel.from_xml_string(xml)
+    period = 1e-3
+    substeps = max(1, round(period / model.opt.timestep))
+    phase = np.linspace(0.0, 1.0, nsim)
+    batch = mujoco.batch.Batch(model, nsim=nsim, nthread=workers)
+    qpos, qvel, ctrl = batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
+    load = int(model.jnt_qposadr[model.joint("load").id])
+    load_v = int(model.jnt_dofadr[model.joint("load").id])
+    start = time.perf_counter()
+    for k in range(round(seconds / period)):
+        u = _bank_torques(k * period, qpos[:, load], qvel[:, load_v], phase, 5.0)
+        ctrl[:] = u[:, None]
+        batch.step(nstep=substeps)
+    batch_wall = time.perf_counter() - start
+    batch_qpos = qpos.copy()
+
+    ctx = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        list(pool.map(_process_job, [(xml, period, period, substeps, 0.0)] * workers))  # warm up
+        start = time.perf_counter()
+        results = list(pool.map(_process_job, [(xml, seconds, period, substeps, p) for p in phase]))
+        process_wall = time.perf_counter() - start
+    identical = all(np.array_equal(q, batch_qpos[i]) for i, (q, _) in enumerate(results))
+    return {
+        "nsim": nsim,
+        "batch_sim_s_per_wall_s": nsim * seconds / batch_wall,
+        "process_sim_s_per_wall_s": nsim * seconds / process_wall,
+        "bit_identical": identical,
+    }
