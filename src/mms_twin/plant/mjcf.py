@@ -13,11 +13,12 @@ its load gap (see :meth:`GearTrainSpec.tooth_angles`), so the backlash coordinat
 z_i = motor_angle_i / n - load_angle is zero mid-gap and |z_i| <= alpha is the free band.
 
 Collision: every tooth is one convex mesh geom (the extruded involute outline of
-:meth:`GearTrainSpec.collision_profile`: the tooth above the lowest point a mating tip can reach); load teeth have contype 1 / conaffinity 2, pinion teeth
-contype 2 / conaffinity 1, so pinions collide with the load gear only. Hubs and shafts are visual
-(group 1, no collision). Solver settings (docs/plant.md, "Contact settings, and why"), kept by the tests:
-PGS (20 sweeps), implicitfast, solref time constant = contact_timeconst_factor × timestep (Newton let teeth
-pass through each other in the prototype).
+:meth:`GearTrainSpec.collision_profile`: the tooth above the lowest point a mating tip can
+reach); load teeth have contype 1 / conaffinity 2, pinion teeth contype 2 / conaffinity 1, so
+pinions collide with the load gear only. Hubs and shafts are visual (group 1, no collision).
+Solver settings (docs/plant.md, "Contact settings, and why"), kept by the tests: PGS (20
+sweeps), implicitfast, solref time constant = contact_timeconst_factor × timestep (Newton let
+teeth pass through each other in the prototype).
 """
 
 from __future__ import annotations
