@@ -6,6 +6,9 @@ source checkout: an installed wheel (a Dask worker, a user's CI) has no checkout
 ``mms4.identified.json``
     The default rig's lumped parameters, identified on the twin (:mod:`mms_twin.plant.identify`);
     the single copy, rewritten by ``mms-twin model identify --write``.
+``mms4_baseline.xml``
+    The default model as it was before the speed work, frozen (never regenerated): what
+    ``mms-twin bench`` times the current model against.
 ``paper_sine.toml``
     The default scenario, the one ``mms-twin bench`` measures; a copy of
     ``scenarios/paper_sine.toml`` that a test keeps identical.
@@ -19,6 +22,9 @@ from pathlib import Path
 
 IDENTIFIED_PARAMETERS: Traversable = resources.files(__name__) / "mms4.identified.json"
 """The default rig's identified parameters (JSON of :class:`~mms_twin.plant.identify.IdentificationReport`)."""
+
+BASELINE_MODEL: Traversable = resources.files(__name__) / "mms4_baseline.xml"
+"""The frozen pre-speed-work default model (MJCF)."""
 
 DEFAULT_SCENARIO: Traversable = resources.files(__name__) / "paper_sine.toml"
 """The default scenario (TOML), ``scenarios/paper_sine.toml``."""
