@@ -9,6 +9,7 @@ back through the viewer's own control API (``rerun.Viewer``), not assumed.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -165,11 +166,15 @@ def test_spawn_without_a_display_gives_up_at_once_and_the_run_goes_on(tmp_path):
     started = time.monotonic()
     proc = mms_twin("run", short_scenario(tmp_path), "--out", out, "--spawn", "--quiet", env=env)
     elapsed = time.monotonic() - started
-    assert proc.returncode == 0, proc.stderr
+    # results complete, a live stream failed: exit 2 (docs/contracts.md), said once, recorded
+    assert proc.returncode == 2, proc.stderr
     warnings = [line for line in proc.stderr.splitlines() if "--spawn" in line]
     assert len(warnings) == 1 and "display" in warnings[0], proc.stderr
     assert "Traceback" not in proc.stderr
     assert {p.name for p in out.iterdir()} >= {"summary.json", "trace.parquet", "recording.rrd"}
+    summary = json.loads((out / "summary.json").read_text())
+    assert [e["sink"] for e in summary["sink_errors"]] == ["live stream"]
+    assert summary["termination"] == "completed"
     # not a 30 s flush timeout: the run costs what a run without --spawn costs, plus seconds
     assert elapsed < 60, f"took {elapsed:.0f} s"
 
