@@ -313,6 +313,41 @@ class TwinPlant:
             sensor_rng, time=0.0, motor_angles=self.motor_angles(), load_angle=self.load_angle()
         )
 
+    def set_state(
+        self,
+        *,
+        load_angle: float,
+        motor_angles: npt.NDArray[np.float64],
+        load_velocity: float = 0.0,
+        motor_velocities: npt.NDArray[np.float64] | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        """Put the train in a given state at t = 0 (replaying a log from a measured state).
+
+        Angles rad (motor side for the motors), velocities rad/s; LuGre bristles relaxed, the
+        disturbance and the encoders reset from ``rng`` (default: a fixed seed). A caller that
+        replays a log compares the true angles (:meth:`motor_angles`, :meth:`load_angle`).
+        """
+        m, d = self._model, self._data
+        mujoco.mj_resetData(m, d)
+        self._qpos[self._load_qpos] = load_angle
+        self._qpos[self._motor_qpos] = np.asarray(motor_angles, dtype=np.float64)
+        self._qvel[self._load_dof] = load_velocity
+        if motor_velocities is not None:
+            self._qvel[self._motor_dof] = np.asarray(motor_velocities, dtype=np.float64)
+        mujoco.mj_forward(m, d)
+        self._period_index = 0
+        self._applied[:] = 0.0
+        self._penetration = 0.0
+        self._warnings0 = self._warning_count.tolist()
+        self._bristle[:] = 0.0
+        disturbance_rng, sensor_rng = (np.random.default_rng(0) if rng is None else rng).spawn(2)
+        self._disturbance.reset(disturbance_rng)
+        self._encoders.reset(
+            sensor_rng, time=0.0, motor_angles=self.motor_angles(), load_angle=self.load_angle()
+        )
+        self._reset_done = True
+
     def step(
         self, motor_torque: npt.NDArray[np.float64], *, extra_load_torque: float = 0.0
     ) -> Measurement:

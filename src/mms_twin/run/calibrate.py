@@ -1,0 +1,1035 @@
+"""Calibrate the twin to a machine from its logs: open-loop replay, output-error least squares.
+
+``mms-twin calibrate LOG ... --scenario BASE.toml`` (docs/calibration.md). For a candidate
+parameter vector p the twin of BASE with p written in replays each window of each log open loop:
+from the measured state at the window's start, under the logged torques, for ``window`` seconds.
+The residual compares what its encoders would read with what the machine's read, on the load
+angle and on the four backlash coordinates z_i = motor_angle_i / n − load_angle (whose gap
+crossings carry the backlash), each in units of its encoder noise floor::
+
+    r_load,k = (θ_sim,k − q_l/2 − θ_meas,k) / σ_l              σ_l = sqrt(q_l²/12 + s_l²)
+    r_z,i,k  = (z_sim,i,k − q_m/(2n) + q_l/2 − (z_meas,i,k − c_i)) / σ_z
+                                                          σ_z = sqrt(σ_m²/n² + σ_l²)
+
+(−q/2: a floor-counting encoder reads half a count low on average, :mod:`mms_twin.plant.sensors`;
+c_i: the encoder offset of z_i, estimated from the flank levels, zero on a twin-made log.) The
+RMS of r is therefore 1 when the twin replays the machine to within its encoders' noise.
+
+Parameters are searched in x = ln(p / p_BASE) inside bounds that are fixed factors of BASE, with
+the Levenberg–Marquardt solver of ``mujoco.minimize`` through ``mujoco.sysid.optimize`` and a
+finite-difference Jacobian (one replay per parameter); the uncertainty is
+``mujoco.sysid.calculate_intervals`` on the Jacobian at the optimum. What the toolbox could not
+do here (its rollout steps bare ``mj_step`` under ``ctrl``, without the twin's friction in
+``qfrc_applied``, its window re-initialisation, or a backlash that needs the tooth meshes
+rebuilt) is done by this module's own replay, passed to ``optimize`` as the residual function.
+
+Two physical facts shape the parameter set (docs/calibration.md, "What is identifiable"):
+
+- viscous friction and bearing damping on one side are the same b·v in the equations of motion;
+  when both are fitted they are one coordinate, their sum, split in BASE's proportion;
+- ``static`` below ``coulomb`` is not a valid law; a candidate below is raised to ``coulomb``.
+
+Before the search the backlash starts from the flank levels of z_i when the logs touch both
+flanks under torque (:func:`flank_levels`); every other parameter starts at BASE.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+import sys
+import time as _time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+import numpy.typing as npt
+
+from mms_twin.control.base import N_MOTORS
+from mms_twin.io.logs import MachineLog, encoder_floor
+from mms_twin.plant.base import PlantDivergedError
+from mms_twin.run.overrides import apply_overrides
+from mms_twin.run.scenario import Scenario, ScenarioError, parse_scenario
+
+__all__ = [
+    "ALIASES",
+    "DEFAULT_FIT",
+    "OPTIONAL_FIT",
+    "CalibrationError",
+    "CalibrationResult",
+    "FitParameter",
+    "Window",
+    "calibrate",
+    "flank_levels",
+    "resolve_fit",
+]
+
+FloatArray = npt.NDArray[np.float64]
+
+DEFAULT_FIT: tuple[str, ...] = (
+    "plant.geometry.circular_backlash",
+    "plant.geometry.load_inertia",
+    "plant.geometry.motor_inertia",
+    "plant.friction_motor.coulomb",
+    "plant.friction_motor.static",
+    "plant.friction_motor.stribeck_velocity",
+    "plant.friction_motor.viscous",
+    "plant.friction_load.coulomb",
+    "plant.friction_load.static",
+    "plant.friction_load.stribeck_velocity",
+    "plant.friction_load.viscous",
+    "plant.geometry.motor_damping",
+    "plant.geometry.load_damping",
+)
+"""What ``mms-twin calibrate`` fits without ``--fit``."""
+
+OPTIONAL_FIT: tuple[str, ...] = (
+    "plant.geometry.contact_timeconst_factor",
+    "plant.geometry.contact_dampratio",
+)
+"""Keys ``--fit`` may add: the tooth contact's stiffness (time constant) and damping ratio."""
+
+ALIASES: dict[str, str] = {
+    "backlash": "plant.geometry.circular_backlash",
+    "load_inertia": "plant.geometry.load_inertia",
+    "motor_inertia": "plant.geometry.motor_inertia",
+    "motor_damping": "plant.geometry.motor_damping",
+    "load_damping": "plant.geometry.load_damping",
+    "contact_timeconst": "plant.geometry.contact_timeconst_factor",
+    "contact_timeconst_factor": "plant.geometry.contact_timeconst_factor",
+    "contact_dampratio": "plant.geometry.contact_dampratio",
+    **{f"{side}.{name}": f"plant.friction_{side}.{name}"
+       for side in ("motor", "load")
+       for name in ("coulomb", "static", "stribeck_velocity", "viscous")},
+}
+"""Short names ``--fit`` accepts besides the dotted scenario keys (and ``default``)."""
+
+# Bounds as factors of BASE (lower, upper); the search is in ln(p / p_BASE).
+_FACTORS: dict[str, tuple[float, float]] = {
+    "circular_backlash": (0.2, 5.0),
+    "load_inertia": (0.25, 4.0),
+    "motor_inertia": (0.25, 4.0),
+    "coulomb": (0.1, 10.0),
+    "static": (0.1, 10.0),
+    "stribeck_velocity": (0.1, 10.0),
+    "viscous": (0.01, 100.0),
+    "motor_damping": (0.01, 100.0),
+    "load_damping": (0.01, 100.0),
+    "contact_timeconst_factor": (0.5, 4.0),
+    "contact_dampratio": (0.25, 4.0),
+}
+_UNITS = {
+    "circular_backlash": "m", "load_inertia": "kg·m²", "motor_inertia": "kg·m² (motor side)",
+    "coulomb": "N·m", "static": "N·m", "stribeck_velocity": "rad/s", "viscous": "N·m·s/rad",
+    "motor_damping": "N·m·s/rad (motor side)", "load_damping": "N·m·s/rad",
+    "contact_timeconst_factor": "physics timesteps", "contact_dampratio": "1",
+}
+_COLLINEAR = {
+    "plant.friction_motor.viscous": "plant.geometry.motor_damping",
+    "plant.friction_load.viscous": "plant.geometry.load_damping",
+}
+_DIVERGED_RESIDUAL = 1.0e3  # per sample, in noise-floor units: a replay that blew up
+
+
+class CalibrationError(ValueError):
+    """Invalid calibration input (``--fit`` key, BASE, logs); one line for the CLI."""
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def _get(data: Mapping[str, Any], key: str) -> Any:
+    node: Any = data
+    for part in key.split("."):
+        node = node[part]
+    return node
+
+
+@dataclasses.dataclass(frozen=True)
+class FitParameter:
+    """One coordinate of the search.
+
+    Attributes
+    ----------
+    name : str
+        The scenario key, or ``"KEY1+KEY2"`` for a merged collinear pair.
+    keys : tuple of str
+        The scenario keys it writes.
+    shares : tuple of float
+        The fraction of the value each key gets (sums to 1).
+    base : float
+        The BASE value (the sum over ``keys``), in ``unit``.
+    lower, upper : float
+        Bounds, same unit.
+    unit : str
+    relative_to : str or None
+        For ``static``: the value searched is the ratio static / coulomb (>= 1), so the
+        Stribeck hump keeps its height while the Coulomb level moves; written as ratio × coulomb.
+    """
+
+    name: str
+    keys: tuple[str, ...]
+    shares: tuple[float, ...]
+    base: float
+    lower: float
+    upper: float
+    unit: str
+    relative_to: str | None = None
+
+    @property
+    def x_bounds(self) -> tuple[float, float]:
+        return math.log(self.lower / self.base), math.log(self.upper / self.base)
+
+    def absolute(self, value: float, overrides: Mapping[str, float]) -> float:
+        """The scenario value of the first key for a searched ``value`` (ratio × coulomb for a
+        relative parameter)."""
+        if self.relative_to is None:
+            return value
+        return overrides[self.keys[0]]
+
+
+def resolve_fit(scenario: Scenario, keys: Sequence[str] | None = None) -> tuple[list[FitParameter], list[str]]:
+    """The search coordinates for ``keys`` (default :data:`DEFAULT_FIT`), and notes on what
+    was left out and why.
+
+    ``keys`` are dotted scenario keys, :data:`ALIASES`, or ``default`` (the default set), so
+    ``["default", "contact_dampratio"]`` widens the set and ``["backlash"]`` narrows it.
+
+    Raises
+    ------
+    CalibrationError
+        For a key that cannot be fitted.
+    """
+    if scenario.plant.kind != "twin":
+        raise CalibrationError(f"{scenario.name}: plant.kind: calibrate fits the twin; BASE must have "
+                               f"kind = \"twin\", got {scenario.plant.kind!r}")
+    requested: list[str] = []
+    for key in keys or ["default"]:
+        if key == "default":
+            requested.extend(DEFAULT_FIT)
+            continue
+        full = ALIASES.get(key, key)
+        if full not in DEFAULT_FIT and full not in OPTIONAL_FIT:
+            raise CalibrationError(
+                f"--fit: {key!r} cannot be fitted; expected default, a short name "
+                f"({', '.join(sorted(ALIASES))}) or one of {', '.join(DEFAULT_FIT + OPTIONAL_FIT)}"
+            )
+        requested.append(full)
+    requested = list(dict.fromkeys(requested))
+    data = scenario.model_dump(mode="python")
+    notes: list[str] = []
+    params: list[FitParameter] = []
+    merged: set[str] = set()
+    for key in requested:
+        if key in merged:
+            continue
+        leaf = key.rsplit(".", 1)[1]
+        if key.startswith("plant.friction_"):
+            side = key.split(".")[1]
+            if _get(data, f"plant.{side}.model") == "none":
+                notes.append(f"{key}: not fitted, BASE has plant.{side}.model = \"none\"")
+                continue
+        group = [key]
+        partner = _COLLINEAR.get(key) or next((v for v, d in _COLLINEAR.items() if d == key), None)
+        if partner in requested:
+            group = sorted([key, partner], key=lambda k: k.startswith("plant.geometry"))
+            merged.update(group)
+            notes.append(f"{group[0]} and {group[1]} are the same b·v in the equations of motion: "
+                         "their sum is fitted, split in BASE's proportion")
+        values = [float(_get(data, k)) for k in group]
+        base = sum(values)
+        if leaf == "static":
+            side = key.split(".")[1]
+            coulomb = float(_get(data, f"plant.{side}.coulomb"))
+            if not coulomb > 0:
+                notes.append(f"{key}: not fitted, BASE coulomb 0 gives static no scale")
+                continue
+            ratio = base / coulomb
+            params.append(FitParameter(
+                name=key, keys=(key,), shares=(1.0,), base=ratio, lower=1.0,
+                upper=max(5.0 * ratio, 1.5), unit="× coulomb",
+                relative_to=f"plant.{side}.coulomb",
+            ))
+            continue
+        if not base > 0:
+            notes.append(f"{'+'.join(group)}: not fitted, BASE value 0 gives no scale to search in")
+            continue
+        lo, hi = _FACTORS[leaf]
+        lower, upper = lo * base, hi * base
+        if leaf == "contact_timeconst_factor":
+            lower = max(lower, 2.0)
+            if not upper > lower:
+                notes.append(f"{key}: not fitted, no room above MuJoCo's minimum of 2")
+                continue
+        if leaf == "circular_backlash":
+            upper = _largest_valid(scenario, key, base, upper)
+        params.append(FitParameter(
+            name="+".join(group), keys=tuple(group),
+            shares=tuple(v / base for v in values) if len(group) > 1 else (1.0,),
+            base=base, lower=lower, upper=upper, unit=_UNITS[leaf],
+        ))
+    return params, notes
+
+
+def _largest_valid(scenario: Scenario, key: str, base: float, upper: float) -> float:
+    """Shrink ``upper`` until the geometry built with it is valid (tooth land, contact)."""
+    raw = scenario.model_dump(mode="python")
+    value = upper
+    for _ in range(40):
+        try:
+            parse_scenario(apply_overrides(raw, {key: value}))
+            return value
+        except ScenarioError:
+            value = base + 0.8 * (value - base)
+    return base * 1.0001
+
+
+def values_to_overrides(params: Sequence[FitParameter], values: Sequence[float],
+                        base_data: Mapping[str, Any]) -> dict[str, float]:
+    """Dotted-key overrides writing ``values`` (one per parameter, in its unit) into the
+    scenario, with ``static >= coulomb`` enforced on each friction side."""
+    out: dict[str, float] = {}
+    for p, v in zip(params, values, strict=True):
+        if p.relative_to is None:
+            for key, share in zip(p.keys, p.shares, strict=True):
+                out[key] = float(v * share)
+    for p, v in zip(params, values, strict=True):
+        if p.relative_to is not None:
+            out[p.keys[0]] = float(max(v, 1.0) * out.get(p.relative_to, _lookup(base_data, p.relative_to, 0.0)))
+    for side in ("friction_motor", "friction_load"):
+        c_key, s_key = f"plant.{side}.coulomb", f"plant.{side}.static"
+        if c_key in out or s_key in out:
+            c = out.get(c_key, _lookup(base_data, c_key, 0.0))
+            s = out.get(s_key, _lookup(base_data, s_key, c))
+            if s < c:
+                out[s_key] = c
+    return out
+
+
+def _lookup(data: Mapping[str, Any], key: str, default: float) -> float:
+    try:
+        return float(_get(data, key))
+    except (KeyError, TypeError):
+        return default
+
+
+# ----------------------------------------------------------------------------- windows
+
+
+@dataclasses.dataclass(frozen=True)
+class Window:
+    """One replay: rows ``start .. stop`` (inclusive) of log ``log``, from its measured state."""
+
+    log: int
+    start: int
+    stop: int
+    load_angle: float
+    load_velocity: float
+    motor_angles: FloatArray
+    motor_velocities: FloatArray
+
+
+def _slope(y: FloatArray, k: int, half: int, dt: float) -> float:
+    """d y / dt at sample k from a local quadratic fit over 2·half+1 samples (one-sided at an
+    end): the velocity of a quantised angle without differentiating its counts."""
+    lo = max(0, min(k - half, y.shape[0] - 2 * half - 1))
+    seg = y[lo:lo + 2 * half + 1]
+    s = (np.arange(seg.shape[0]) + lo - k) * dt
+    coef = np.polyfit(s, seg, 2)
+    return float(coef[1])
+
+
+def _window_score(log: MachineLog, start: int, stop: int, gear_ratio: float) -> float:
+    """How much a window shows: gap crossings (sign changes of z_i about its middle), load
+    velocity reversals and torque variation, each normalised (ours, a heuristic)."""
+    z = log.motor_angles[start:stop] / gear_ratio - log.load_angle[start:stop, None]
+    z = z - np.median(z, axis=0)
+    crossings = float(np.sum(np.abs(np.diff(np.sign(z), axis=0)) > 0))
+    v = np.diff(log.load_angle[start:stop])
+    reversals = float(np.sum(np.abs(np.diff(np.sign(v[np.abs(v) > 0]))) > 0))
+    tau = log.motor_torque[start:stop]
+    return crossings + 0.2 * reversals + float(np.std(tau)) / (float(np.std(log.motor_torque)) + 1e-12)
+
+
+def make_windows(
+    logs: Sequence[MachineLog], *, window: float, budget: float, gear_ratio: float,
+    velocity_half_width: int = 8,
+) -> list[Window]:
+    """Non-overlapping windows of ``window`` s from every log, the most telling first (round
+    robin over logs), until ``budget`` s of replay; each re-initialised from the measured state
+    (angles as read + half a count, velocities from local quadratic fits)."""
+    per_log: list[list[tuple[float, int, int]]] = []
+    for j, log in enumerate(logs):
+        dt = log.sample_period
+        n = max(2, int(round(window / dt)))
+        first = velocity_half_width
+        cands = []
+        for start in range(first, log.n_samples - n, n):
+            cands.append((_window_score(log, start, start + n + 1, gear_ratio), j, start))
+        if not cands and log.n_samples > first + 2:
+            cands.append((0.0, j, first))
+        cands.sort(reverse=True)
+        per_log.append(cands)
+    chosen: list[tuple[int, int, int]] = []
+    used = 0.0
+    depth = 0
+    while used < budget - 1e-9 and any(depth < len(c) for c in per_log):
+        for cands in per_log:
+            if depth < len(cands) and used < budget - 1e-9:
+                _, j, start = cands[depth]
+                log = logs[j]
+                n = min(max(2, int(round(window / log.sample_period))), log.n_samples - 1 - start)
+                chosen.append((j, start, start + n))
+                used += n * log.sample_period
+        depth += 1
+    chosen.sort()
+    out = []
+    for j, start, stop in chosen:
+        log = logs[j]
+        dt = log.sample_period
+        h = min(velocity_half_width, (log.n_samples - 1) // 2)
+        if log.load_velocity is not None and log.motor_velocities is not None:
+            load_velocity = float(log.load_velocity[start])
+            motor_velocities = log.motor_velocities[start].copy()
+        else:
+            load_velocity = _slope(log.load_angle, start, h, dt)
+            motor_velocities = np.array([_slope(log.motor_angles[:, i], start, h, dt)
+                                         for i in range(N_MOTORS)])
+        out.append(Window(
+            log=j, start=start, stop=stop,
+            load_angle=float(log.load_angle[start]),
+            load_velocity=load_velocity,
+            motor_angles=log.motor_angles[start].copy(),
+            motor_velocities=motor_velocities,
+        ))
+    return out
+
+
+def flank_levels(log: MachineLog, *, gear_ratio: float, mesh_stiffness: float,
+                 torque_threshold: float, min_samples: int = 20) -> tuple[FloatArray, FloatArray]:
+    """Half free play α_i and encoder offset c_i of each z_i, rad, from the flank levels.
+
+    With motor i pushing forward (τ_i > threshold) its pinion rests on the forward flank,
+    z_i = c_i + α + n·τ_i/k; pushing back, z_i = c_i − α + n·τ_i/k (mesh deflection n·τ/k,
+    k load-referred). The medians of z_i − n·τ_i/k over both sets give α_i and c_i; NaN for a
+    motor that did not push both ways on at least ``min_samples`` samples.
+    """
+    z = log.motor_angles / gear_ratio - log.load_angle[:, None]
+    zc = z - gear_ratio * log.motor_torque / mesh_stiffness
+    alpha = np.full(N_MOTORS, np.nan)
+    offset = np.full(N_MOTORS, np.nan)
+    for i in range(N_MOTORS):
+        plus = zc[log.motor_torque[:, i] > torque_threshold, i]
+        minus = zc[log.motor_torque[:, i] < -torque_threshold, i]
+        if plus.size >= min_samples and minus.size >= min_samples:
+            hi, lo = float(np.median(plus)), float(np.median(minus))
+            alpha[i] = 0.5 * (hi - lo)
+            offset[i] = 0.5 * (hi + lo)
+    return alpha, offset
+
+
+def _friction_shape(spec: Any, v: FloatArray) -> FloatArray:
+    """The Stribeck law of ``spec`` per unit Coulomb level, without its viscous part:
+    (1 + (Ts/Tc − 1)·exp(−(v/vs)²))·tanh(v/v_eps) (docs/plant.md, friction)."""
+    ratio = spec.static / spec.coulomb if spec.coulomb > 0 else 1.0
+    return (1.0 + (ratio - 1.0) * np.exp(-(v / spec.stribeck_velocity) ** 2)) * np.tanh(
+        v / spec.smoothing_velocity)
+
+
+def regression_start(logs: Sequence[MachineLog], base: Scenario, *, alpha: float,
+                     offsets: FloatArray, half_width: int = 12) -> tuple[dict[str, float], list[str]]:
+    """Equation-error estimates that start the replay fit near the answer (cheap: no replay).
+
+    Derivatives are Savitzky–Golay fits (cubic, 2·half_width+1 samples) of the encoder angles.
+
+    - Meshes closed (every |z_i − c_i| ≥ 0.8·α, away from flank changes): the train is rigid,
+      J·θ̈ = n·Στ_i − b·θ̇ − C_l·f_l(θ̇) − N·n·C_m·f_m(n·θ̇), J = J_l + N·n²·J_m,
+      b = b_l + N·n²·b_m, f the friction shapes of BASE per unit Coulomb level: linear least
+      squares for (J, b, C), with C the load-referred Coulomb total split in BASE's proportion.
+    - Pinion i inside its gap (|z_i − c_i| < 0.6·α): free flight,
+      J_m·φ̈_i = τ_i − b_m·φ̇_i − C_m·f_m(φ̇_i): least squares for (J_m, b_m, C_m).
+
+    Returns scenario-key values for what could be estimated, and notes.
+    """
+    from scipy.signal import savgol_filter
+
+    cfg = base.plant
+    g = cfg.geometry
+    n = g.gear_ratio
+    fm, fl = cfg.friction_motor, cfg.friction_load
+    rigid_rows: list[FloatArray] = []
+    rigid_rhs: list[FloatArray] = []
+    free_rows: list[FloatArray] = []
+    free_rhs: list[FloatArray] = []
+    width = 2 * half_width + 1
+    edge = half_width + 2
+    for log in logs:
+        if log.n_samples < 3 * width:
+            continue
+        dt = log.sample_period
+        th_v = savgol_filter(log.load_angle, width, 3, deriv=1, delta=dt)
+        th_a = savgol_filter(log.load_angle, width, 3, deriv=2, delta=dt)
+        ph_v = savgol_filter(log.motor_angles, width, 3, deriv=1, delta=dt, axis=0)
+        ph_a = savgol_filter(log.motor_angles, width, 3, deriv=2, delta=dt, axis=0)
+        z = log.motor_angles / n - log.load_angle[:, None] - offsets[None, :]
+        closed = np.abs(z) >= 0.8 * alpha
+        flank = np.sign(z) * closed
+        # away from any flank change: the derivative fits must not straddle an impact
+        steady = np.ones(log.n_samples, dtype=bool)
+        change = np.any(np.diff(flank, axis=0) != 0, axis=1)
+        for k in np.flatnonzero(change):
+            steady[max(0, k - edge):k + edge + 1] = False
+        steady[:edge] = steady[-edge:] = False
+        rows = closed.all(axis=1) & steady
+        if rows.any():
+            v = th_v[rows]
+            shape = fl.coulomb * _friction_shape(fl, v) if fl.model != "none" else 0 * v
+            shape = shape + (N_MOTORS * n * fm.coulomb * _friction_shape(fm, n * v)
+                             if fm.model != "none" else 0 * v)
+            rigid_rows.append(np.column_stack([th_a[rows], v, shape]))
+            rigid_rhs.append(n * log.motor_torque[rows].sum(axis=1))
+        for i in range(N_MOTORS):
+            inside = np.abs(z[:, i]) < 0.6 * alpha
+            free = inside.copy()
+            for k in np.flatnonzero(np.diff(inside.astype(int)) != 0):
+                free[max(0, k - edge):k + edge + 1] = False
+            free[:edge] = free[-edge:] = False
+            if free.any() and fm.model != "none":
+                v = ph_v[free, i]
+                free_rows.append(np.column_stack([ph_a[free, i], v, _friction_shape(fm, v)]))
+                free_rhs.append(log.motor_torque[free, i])
+    out: dict[str, float] = {}
+    notes: list[str] = []
+    min_rows = 200
+    if free_rows and sum(r.shape[0] for r in free_rows) >= min_rows:
+        a, b = np.vstack(free_rows), np.concatenate(free_rhs)
+        (j_m, b_m, c_m), *_ = np.linalg.lstsq(a, b, rcond=None)
+        if j_m > 0 and c_m > 0:
+            out["plant.geometry.motor_inertia"] = float(j_m)
+            out["plant.friction_motor.coulomb"] = float(c_m)
+            if b_m > 0:
+                out["viscous_motor_total"] = float(b_m)
+            notes.append(f"motor inertia and friction start from free flight in the gap "
+                         f"({a.shape[0]} samples)")
+    else:
+        notes.append("no free flight in the gap long enough: motor parameters start at BASE")
+    if rigid_rows and sum(r.shape[0] for r in rigid_rows) >= min_rows:
+        a, b = np.vstack(rigid_rows), np.concatenate(rigid_rhs)
+        (j_tot, b_tot, c_scale), *_ = np.linalg.lstsq(a, b, rcond=None)
+        j_m = out.get("plant.geometry.motor_inertia", g.motor_inertia)
+        j_l = j_tot - N_MOTORS * n * n * j_m
+        if j_l > 0:
+            out["plant.geometry.load_inertia"] = float(j_l)
+        if c_scale > 0:
+            c_m = out.get("plant.friction_motor.coulomb")
+            if c_m is not None and fm.coulomb > 0:
+                # the motor share is known from free flight: the rest is the load's
+                c_load = c_scale * fl.coulomb + c_scale * N_MOTORS * n * fm.coulomb - N_MOTORS * n * c_m
+                if c_load > 0:
+                    out["plant.friction_load.coulomb"] = float(c_load)
+            else:
+                out["plant.friction_load.coulomb"] = float(c_scale * fl.coulomb)
+                if fm.model != "none":
+                    out["plant.friction_motor.coulomb"] = float(c_scale * fm.coulomb)
+        b_m = out.get("viscous_motor_total", fm.viscous + g.motor_damping)
+        b_l = b_tot - N_MOTORS * n * n * b_m
+        if b_l > 0:
+            out["viscous_load_total"] = float(b_l)
+        notes.append(f"load inertia and friction start from rigid motion ({a.shape[0]} samples)")
+    else:
+        notes.append("too little rigid motion: load parameters start at BASE")
+    return out, notes
+
+
+# ----------------------------------------------------------------------------- replay
+
+
+@dataclasses.dataclass(frozen=True)
+class _Floors:
+    load: float
+    z: float
+    load_half_count: float
+    motor_half_count: float
+
+
+class _Replay:
+    """The residual of a candidate scenario over the chosen windows (module notes)."""
+
+    def __init__(self, logs: Sequence[MachineLog], windows: Sequence[Window], base: Scenario,
+                 offsets: FloatArray) -> None:
+        self.logs, self.windows, self.base = logs, windows, base
+        self.offsets = offsets
+        s = base.plant.sensors
+        n = base.plant.geometry.gear_ratio
+        fl = encoder_floor(s.load_counts_per_rev, s.load_noise_std)
+        fm = encoder_floor(s.motor_counts_per_rev, s.motor_noise_std)
+        self.floors = _Floors(
+            load=fl, z=math.sqrt((fm / n) ** 2 + fl ** 2),
+            load_half_count=0.5 * s.load_resolution, motor_half_count=0.5 * s.motor_resolution,
+        )
+        self.gear_ratio = n
+        # per window (delta load angle rad, delta rigid velocity rad/s load side) added to the
+        # measured initial state: the nuisance states refine_states estimates
+        self.adjust = np.zeros((len(windows), 2))
+        self.evaluations = 0
+        self.sim_seconds = sum((w.stop - w.start) * logs[w.log].sample_period for w in windows)
+
+    def measured(self, w: Window) -> tuple[FloatArray, FloatArray]:
+        log = self.logs[w.log]
+        rows = slice(w.start + 1, w.stop + 1)
+        load = log.load_angle[rows]
+        z = log.motor_angles[rows] / self.gear_ratio - load[:, None] - self.offsets[None, :]
+        return load, z
+
+    def simulate(self, scenario: Scenario, adjust: FloatArray | None = None
+                 ) -> list[tuple[FloatArray, FloatArray] | None]:
+        """Per window the predicted readings ``(load (N,), z (N, 4))``, None if it diverged;
+        ``adjust`` (n_windows, 2) overrides :attr:`adjust`."""
+        adjust = self.adjust if adjust is None else adjust
+        from mms_twin.plant.disturbance import DisturbanceSpec
+        from mms_twin.plant.twin import TwinPlant
+
+        cfg = scenario.plant
+        g = cfg.geometry
+        n = self.gear_ratio
+        alpha = 0.5 * g.backlash_angle
+        k_mesh = g.mesh_stiffness_estimate
+        out: list[tuple[FloatArray, FloatArray] | None] = []
+        plants: dict[float, TwinPlant] = {}
+        hl, hm = self.floors.load_half_count, self.floors.motor_half_count
+        for w, (d_angle, d_velocity) in zip(self.windows, adjust, strict=True):
+            log = self.logs[w.log]
+            dt = log.sample_period
+            plant = plants.get(dt)
+            if plant is None:
+                extra = {} if cfg.penetration_limit is None else {"penetration_limit": cfg.penetration_limit}
+                try:
+                    plant = TwinPlant(
+                        g, control_period=dt, friction_motor=cfg.friction_motor,
+                        friction_load=cfg.friction_load, disturbance=DisturbanceSpec(),
+                        sensors=cfg.sensors, torque_limit=cfg.torque_limit, **extra,
+                    )
+                except ValueError:  # e.g. friction too stiff for the explicit step: no twin
+                    out.append(None)
+                    continue
+                plants[dt] = plant
+            # measured state -> true state: + half a count, minus the z offsets, z clamped into
+            # the candidate's gap plus the static mesh deflection under the logged torque
+            theta = w.load_angle + hl + d_angle
+            z0 = (w.motor_angles + hm) / n - (w.load_angle + hl) - self.offsets
+            tau0 = log.motor_torque[w.start]
+            reach = alpha + np.abs(tau0) * n / k_mesh
+            z0 = np.clip(z0, -reach, reach)
+            in_contact = np.abs(z0) >= alpha - 1e-9
+            vel = np.where(in_contact, n * w.load_velocity, w.motor_velocities) + n * d_velocity
+            plant.set_state(load_angle=theta, motor_angles=n * (theta + z0),
+                            load_velocity=w.load_velocity + d_velocity, motor_velocities=vel)
+            steps = w.stop - w.start
+            load_sim = np.empty(steps)
+            motor_sim = np.empty((steps, N_MOTORS))
+            torques = log.motor_torque
+            try:
+                for k in range(steps):
+                    plant.step(torques[w.start + k])
+                    load_sim[k] = plant.load_angle()
+                    motor_sim[k] = plant.motor_angles()
+            except PlantDivergedError:
+                out.append(None)
+                continue
+            # what the encoders would read on average (floor counting: half a count low)
+            load_read = load_sim - hl
+            z_read = (motor_sim - hm) / n - load_read[:, None]
+            out.append((load_read, z_read))
+        self.evaluations += 1
+        return out
+
+    def _window_residual(self, w: Window, sim: tuple[FloatArray, FloatArray] | None) -> FloatArray:
+        steps = w.stop - w.start
+        if sim is None:
+            return np.full(steps * (1 + N_MOTORS), _DIVERGED_RESIDUAL)
+        load_m, z_m = self.measured(w)
+        return np.concatenate([(sim[0] - load_m) / self.floors.load,
+                               ((sim[1] - z_m) / self.floors.z).ravel()])
+
+    def refine_states(self, scenario: Scenario, *, iterations: int = 2,
+                      velocity_step: float = 1.0e-3) -> None:
+        """Gauss–Newton on each window's initial load angle and rigid velocity (every shaft
+        shifted together, motors n times the load) at fixed parameters: the measured start
+        state is quantised and its velocity is a fit, and an initial-velocity error grows
+        linearly over the window. The angle's sensitivity is exact (the train is rotation
+        invariant: a shift moves the load reading and leaves z alone); the velocity's is a
+        finite difference of one extra replay. ``velocity_step`` rad/s."""
+        for _ in range(iterations):
+            base = self.simulate(scenario)
+            bumped = self.adjust.copy()
+            bumped[:, 1] += velocity_step
+            moved = self.simulate(scenario, bumped)
+            for j, w in enumerate(self.windows):
+                if base[j] is None or moved[j] is None:
+                    continue
+                r0 = self._window_residual(w, base[j])
+                r1 = self._window_residual(w, moved[j])
+                steps = w.stop - w.start
+                s_angle = np.concatenate([np.full(steps, 1.0 / self.floors.load),
+                                          np.zeros(steps * N_MOTORS)])
+                s_vel = (r1 - r0) / velocity_step
+                jac = np.column_stack([s_angle, s_vel])
+                delta, *_ = np.linalg.lstsq(jac, -r0, rcond=None)
+                # a trust region: the start state is known to a few counts and mrad/s
+                delta[0] = float(np.clip(delta[0], -20 * self.floors.load, 20 * self.floors.load))
+                delta[1] = float(np.clip(delta[1], -0.05, 0.05))
+                self.adjust[j] += delta
+
+    def residual(self, scenario: Scenario | None) -> FloatArray:
+        """Stacked residual in noise-floor units (module notes); large for invalid/diverged."""
+        size = sum((w.stop - w.start) * (1 + N_MOTORS) for w in self.windows)
+        if scenario is None:
+            return np.full(size, _DIVERGED_RESIDUAL)
+        sims = self.simulate(scenario)
+        return np.concatenate([self._window_residual(w, sim)
+                               for w, sim in zip(self.windows, sims, strict=True)])
+
+    def per_signal(self, scenario: Scenario) -> tuple[dict[str, dict[str, float]], list[Any]]:
+        """RMS residual per signal (rad and in floor units), and the simulated windows."""
+        sims = self.simulate(scenario)
+        load_sq, z_sq, count = 0.0, np.zeros(N_MOTORS), 0
+        diverged = 0
+        for w, sim in zip(self.windows, sims, strict=True):
+            if sim is None:
+                diverged += 1
+                continue
+            load_m, z_m = self.measured(w)
+            load_sq += float(np.sum((sim[0] - load_m) ** 2))
+            z_sq += np.sum((sim[1] - z_m) ** 2, axis=0)
+            count += load_m.shape[0]
+        count = max(count, 1)
+        f = self.floors
+        out = {"load_angle": {"rms": math.sqrt(load_sq / count),
+                              "rms_over_floor": math.sqrt(load_sq / count) / f.load}}
+        for i in range(N_MOTORS):
+            rms = math.sqrt(float(z_sq[i]) / count)
+            out[f"z{i + 1}"] = {"rms": rms, "rms_over_floor": rms / f.z}
+        total = math.sqrt((load_sq / f.load ** 2 + float(np.sum(z_sq)) / f.z ** 2) / (count * (1 + N_MOTORS)))
+        out["all"] = {"rms_over_floor": total, "diverged_windows": diverged}
+        return out, sims
+
+
+# ----------------------------------------------------------------------------- the fit
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationResult:
+    """What :func:`calibrate` found.
+
+    Attributes
+    ----------
+    scenario : Scenario
+        BASE with the fitted values written in.
+    data : dict
+        Its raw mapping (BASE's raw data with :func:`~mms_twin.run.overrides.apply_overrides`),
+        what ``calibrated.toml`` holds.
+    report : dict
+        What ``calibration.json`` holds (docs/calibration.md).
+    before, after : list
+        Per window the simulated readings at the start and at the fit (None: diverged).
+    measured : list
+        Per window the measured ``(load, z)``.
+    windows : list of Window
+    """
+
+    scenario: Scenario
+    data: dict[str, Any]
+    report: dict[str, Any]
+    before: list[Any]
+    after: list[Any]
+    measured: list[Any]
+    windows: list[Window]
+    sample_periods: list[float]
+
+
+class _Progress:
+    """``calibrate: iteration 3  cost 1.234e+03  evaluations 40  12.3 s`` lines on stderr."""
+
+    def __init__(self, stream: TextIO | None, quiet: bool) -> None:
+        self.stream = sys.stderr if stream is None else stream
+        self.quiet = quiet
+        self.start = _time.perf_counter()
+
+    def line(self, text: str) -> None:
+        if not self.quiet:
+            print(f"calibrate: {text}  ({_time.perf_counter() - self.start:.1f} s)",
+                  file=self.stream, flush=True)
+
+
+def calibrate(
+    logs: Sequence[MachineLog],
+    base: Scenario,
+    *,
+    base_data: Mapping[str, Any] | None = None,
+    fit: Sequence[str] | None = None,
+    window: float = 0.25,
+    budget: float = 4.0,
+    max_iterations: int = 20,
+    fd_step: float = 1.0e-3,
+    rounds: int = 2,
+    quiet: bool = False,
+    stream: TextIO | None = None,
+) -> CalibrationResult:
+    """Fit the twin of ``base`` to ``logs`` (module notes).
+
+    Parameters
+    ----------
+    logs : sequence of MachineLog
+        Validated logs (:func:`mms_twin.io.logs.read_log`), fitted jointly.
+    base : Scenario
+        BASE: starting values, bounds (fixed factors of it), everything not fitted.
+    base_data : mapping, optional
+        BASE's raw scenario mapping (as parsed from its file); the fitted values are written
+        into it. Default: ``base.model_dump()``.
+    fit : sequence of str, optional
+        ``--fit`` keys (:func:`resolve_fit`).
+    window : float
+        Replay window, s: each starts from the measured state.
+    budget : float
+        Replay seconds per evaluation: the most telling windows up to this total.
+    max_iterations : int
+        Levenberg–Marquardt iterations.
+    fd_step : float
+        Finite-difference step in ln p.
+    rounds : int
+        Alternations of (refine the windows' start states, fit the parameters); the later
+        rounds get half the iterations.
+    quiet : bool
+        No progress lines.
+    stream : text stream, optional
+        Where progress goes (default stderr).
+    """
+    import mujoco.sysid as sysid
+
+    started = _time.perf_counter()
+    progress = _Progress(stream, quiet)
+    raw = dict(base_data) if base_data is not None else base.model_dump(mode="json")
+    if not logs:
+        raise CalibrationError("calibrate: give one or more logs")
+    params, notes = resolve_fit(base, fit)
+    if not params:
+        raise CalibrationError("--fit: nothing left to fit (" + "; ".join(notes) + ")")
+    g = base.plant.geometry
+    n = g.gear_ratio
+
+    # Backlash start and z offsets from the flank levels, where the logs show both flanks.
+    threshold = max(0.05 * base.plant.torque_limit, 3.0 * base.plant.friction_motor.static)
+    alphas, offsets = [], []
+    for log in logs:
+        a, c = flank_levels(log, gear_ratio=n, mesh_stiffness=g.mesh_stiffness_estimate,
+                            torque_threshold=threshold)
+        alphas.append(a)
+        offsets.append(c)
+    alpha_all = np.concatenate(alphas)
+    offset = np.nanmedian(np.vstack(offsets), axis=0) if np.isfinite(np.vstack(offsets)).any(axis=0).all() \
+        else np.zeros(N_MOTORS)
+    offset = np.nan_to_num(offset)
+    starts = {p.name: p.base for p in params}
+    backlash_note = "BASE value (the logs do not press every pinion on both flanks)"
+    for p in params:
+        if p.keys == ("plant.geometry.circular_backlash",) and np.isfinite(alpha_all).sum() >= 2:
+            est = 2.0 * float(np.nanmedian(alpha_all)) * g.load_pitch_radius
+            if p.lower < est < p.upper:
+                starts[p.name] = est
+                backlash_note = "from the flank levels of z_i (flank_levels)"
+
+    alpha_start = 0.5 * starts.get("plant.geometry.circular_backlash", g.circular_backlash) / g.load_pitch_radius
+    estimates, regression_notes = regression_start(logs, base, alpha=alpha_start, offsets=offset)
+    start_notes: dict[str, str] = {}
+    for p in params:
+        if len(p.keys) > 1:  # a merged viscous + damping pair
+            side = "motor" if "motor" in p.name else "load"
+            value = estimates.get(f"viscous_{side}_total")
+        else:
+            value = estimates.get(p.keys[0])
+        if value is not None and p.lower < value < p.upper:
+            starts[p.name] = value
+            start_notes[p.name] = "equation-error regression (regression_start)"
+    windows = make_windows(logs, window=window, budget=budget, gear_ratio=n)
+    replay = _Replay(logs, windows, base, offset)
+    progress.line(f"{len(params)} parameters, {len(windows)} windows of {window:g} s "
+                  f"({replay.sim_seconds:.2f} s of replay per evaluation) from {len(logs)} log(s)")
+
+    def scenario_at(values: Sequence[float]) -> Scenario | None:
+        overrides = values_to_overrides(params, values, raw)
+        try:
+            return parse_scenario(apply_overrides(raw, overrides))
+        except (ScenarioError, ValueError):
+            return None
+
+    # Start point in x = ln(p / p_BASE).
+    x_start = np.array([math.log(starts[p.name] / p.base) for p in params])
+    pdict = sysid.ParameterDict()
+    for p, x0 in zip(params, x_start, strict=True):
+        lo, hi = p.x_bounds
+        pdict.add(sysid.Parameter(p.name, nominal=float(np.clip(x0, lo, hi)), min_value=lo, max_value=hi))
+
+    def values_of(x: FloatArray) -> list[float]:
+        return [p.base * math.exp(float(xi)) for p, xi in zip(params, x, strict=True)]
+
+    state = {"best": math.inf, "iteration": 0}
+
+    def residual_fn(x: FloatArray, _params: Any) -> tuple[list[FloatArray], None, None]:
+        x = np.asarray(x, dtype=np.float64)
+        cols = x.reshape(x.shape[0], -1)
+        res = np.column_stack([replay.residual(scenario_at(values_of(cols[:, j])))
+                               for j in range(cols.shape[1])])
+        cost = 0.5 * np.sum(res ** 2, axis=0)
+        if cost.min() < state["best"]:
+            state["best"] = float(cost.min())
+        return [res if x.ndim > 1 else res[:, 0]], None, None
+
+    def on_iteration(trace: list[Any]) -> None:
+        state["iteration"] += 1
+        progress.line(f"iteration {state['iteration']}  cost {float(trace[-1].objective):.4e}  "
+                      f"evaluations {replay.evaluations}")
+
+    start_scenario = scenario_at(values_of(pdict.as_vector()))
+    if start_scenario is None:
+        raise CalibrationError(f"{base.name}: the starting point is not a valid scenario")
+    replay.refine_states(start_scenario)
+    progress.line("window start states refined at the start parameters")
+    before_stats, before_sims = replay.per_signal(start_scenario)
+    cost_start = 0.5 * float(np.sum(replay.residual(start_scenario) ** 2))
+    progress.line(f"start  cost {cost_start:.4e}  residual {before_stats['all']['rms_over_floor']:.3g}"
+                  " x noise floor")
+    solver_log = io.StringIO()
+    result = None
+    for round_ in range(rounds):
+        # nuisance states at the current parameters, then the parameters at those states
+        if round_ > 0:
+            replay.refine_states(scenario_at(values_of(pdict.as_vector())) or start_scenario)
+            progress.line(f"round {round_ + 1}/{rounds}: window start states refined")
+        iterations_now = max_iterations if round_ == 0 else max(2, max_iterations // 2)
+        pdict, result = sysid.optimize(
+            pdict, residual_fn, optimizer="mujoco", verbose=False, max_iters=iterations_now,
+            eps=fd_step, output=solver_log, iter_callback=on_iteration,
+            # columns scaled by their norms (the coordinates' sensitivities differ by 10^4), and
+            # a regulariser that grows x10 per rejected step: the default x1.26 from zero
+            # spends tens of replays per rejection on this ill-conditioned problem (measured)
+            x_scale="jac", mu_min=1.0e-3, mu_factor=10.0,
+        )
+        pdict = pdict.copy()
+        for p_ in pdict.values():  # the next round starts where this one ended
+            p_.nominal = p_.value.copy()
+    x_opt = np.asarray(pdict.as_vector(), dtype=np.float64)
+    fitted_values = values_of(x_opt)
+    fitted = scenario_at(fitted_values)
+    if fitted is None:  # cannot happen inside the bounds, but never write an invalid file
+        raise CalibrationError(f"{base.name}: the fitted point is not a valid scenario")
+    after_stats, after_sims = replay.per_signal(fitted)
+    r_opt = replay.residual(fitted)
+    cost_final = 0.5 * float(np.sum(r_opt ** 2))
+    jac = np.asarray(result.jac, dtype=np.float64) if result.jac is not None else np.zeros((0, 0))
+    try:
+        cov, ci95 = sysid.calculate_intervals([r_opt], jac)
+        sd_x = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    except (np.linalg.LinAlgError, ValueError):
+        sd_x = np.full(len(params), np.inf)
+        ci95 = np.full(len(params), np.inf)
+    solver_text = solver_log.getvalue().strip().splitlines()
+    termination = next((ln for ln in reversed(solver_text) if ln.startswith("Terminated")), "")
+    iterations = max(0, int(state["iteration"]) - rounds)  # each round also reports its end
+    converged = bool(termination) and "maximum" not in termination.lower()
+    progress.line(f"done  cost {cost_start:.4e} -> {cost_final:.4e}  residual "
+                  f"{after_stats['all']['rms_over_floor']:.3g} x noise floor")
+
+    overrides = values_to_overrides(params, fitted_values, raw)
+    start_overrides = values_to_overrides(
+        params, [p.base * math.exp(float(xs)) for p, xs in zip(params, x_start, strict=True)], raw)
+    base_values = base.model_dump(mode="python")
+    data = apply_overrides(raw, overrides)
+    parameters: dict[str, Any] = {}
+    for p, v, sx, ci, xs in zip(params, fitted_values, sd_x, ci95, x_start, strict=True):
+        entry: dict[str, Any] = {
+            "keys": list(p.keys),
+            "unit": p.unit,
+            "base": p.base,
+            "start": p.base * math.exp(float(xs)),
+            "fit": v,
+            "bounds": [p.lower, p.upper],
+            "uncertainty": v * float(sx) if math.isfinite(sx) else None,
+            "relative_uncertainty": float(sx) if math.isfinite(sx) else None,
+            "ci95_relative": float(ci) if math.isfinite(ci) else None,
+            "at_bound": bool(abs(v - p.lower) <= 1e-6 * p.lower or abs(v - p.upper) <= 1e-6 * p.upper),
+        }
+        if len(p.keys) > 1:
+            entry["split"] = {k: v * s for k, s in zip(p.keys, p.shares, strict=True)}
+        if p.relative_to is not None:  # static: searched as a ratio, reported in N·m
+            key = p.keys[0]
+            entry.update({
+                "unit": _UNITS["static"], "searched_as": f"ratio to {p.relative_to}",
+                "ratio_fit": v, "ratio_bounds": [p.lower, p.upper],
+                "base": float(_get(base_values, key)),
+                "start": start_overrides[key], "fit": overrides[key],
+                "bounds": [p.lower * overrides[p.relative_to], p.upper * overrides[p.relative_to]],
+                "uncertainty": overrides[key] * float(sx) if math.isfinite(sx) else None,
+            })
+        if p.keys == ("plant.geometry.circular_backlash",):
+            entry["start_from"] = backlash_note
+        elif p.name in start_notes:
+            entry["start_from"] = start_notes[p.name]
+        else:
+            entry["start_from"] = "BASE value"
+        parameters[p.name] = entry
+    total = after_stats["all"]["rms_over_floor"]
+    verdict = ("within the encoders' noise" if total <= 2.0 else
+               "close: small systematic differences" if total <= 5.0 else
+               "model mismatch: the twin cannot replay these logs to the encoders' precision")
+    load_var = []
+    for w, sim in zip(windows, after_sims, strict=True):
+        if sim is not None:
+            m, _ = replay.measured(w)
+            load_var.append(float(np.sum((m - m[0]) ** 2)))
+    explained = None
+    if load_var and sum(load_var) > 0:
+        count = sum(w.stop - w.start for w in windows)
+        explained = 1.0 - after_stats["load_angle"]["rms"] ** 2 * count / sum(load_var)
+    report: dict[str, Any] = {
+        "base": base.name,
+        "logs": [log.source for log in logs],
+        "fit": [p.name for p in params],
+        "notes": notes + regression_notes,
+        "parameters": parameters,
+        "encoder_offsets": {f"z{i + 1}": float(offset[i]) for i in range(N_MOTORS)},
+        "noise_floor": {"load_angle": replay.floors.load, "z": replay.floors.z},
+        "residuals": {"before": before_stats, "after": after_stats},
+        "match": {
+            "rms_over_noise_floor": total,
+            "load_angle_explained_fraction": explained,
+            "verdict": verdict,
+        },
+        "windows": {
+            "length_s": window,
+            "replay_s_per_evaluation": replay.sim_seconds,
+            "list": [{"log": logs[w.log].source, "start_s": float(logs[w.log].time[w.start]),
+                      "stop_s": float(logs[w.log].time[w.stop])} for w in windows],
+        },
+        "optimizer": {
+            "backend": "mujoco.sysid.optimize, optimizer='mujoco' (mujoco.minimize.least_squares, "
+                       "Levenberg-Marquardt, finite-difference Jacobian); uncertainty: "
+                       "mujoco.sysid.calculate_intervals",
+            "space": "ln(p / p_BASE)",
+            "fd_step": fd_step,
+            "iterations": iterations,
+            "evaluations": replay.evaluations,
+            "cost_start": cost_start,
+            "cost_final": cost_final,
+            "termination": termination,
+            "converged": converged,
+        },
+        "wall_time_s": _time.perf_counter() - started,
+    }
+    measured = [replay.measured(w) for w in windows]
+    return CalibrationResult(
+        scenario=fitted, data=data, report=report, before=before_sims, after=after_sims,
+        measured=measured, windows=windows,
+        sample_periods=[logs[w.log].sample_period for w in windows],
+    )
