@@ -185,6 +185,62 @@ def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
     return EXIT_OK
 
 
+def _cmd_calibrate(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``mms-twin calibrate LOG ... --scenario BASE``: fit the twin to machine logs."""
+    from mms_twin.io.calibration_files import write_calibration
+    from mms_twin.io.logs import LogError, read_log
+    from mms_twin.run.calibrate import CalibrationError, calibrate, load_base
+
+    base, data = load_base(args.scenario)
+    for name, value in (("--window", args.window), ("--budget", args.budget)):
+        if not value > 0:
+            return _fail(f"{name}: must be > 0, got {value}")
+    try:
+        logs = [read_log(p, torque_limit=base.plant.torque_limit,
+                         physics_timestep=base.plant.geometry.physics_timestep) for p in args.logs]
+        out_dir = Path(args.out) if args.out else Path(os.environ.get("MMS_TWIN_RUNS", "runs")) / f"{base.name}-calibration"
+        result = calibrate(logs, base, base_data=data, fit=args.fit, window=args.window,
+                           budget=args.budget, max_iterations=args.iterations, quiet=args.quiet)
+    except (LogError, CalibrationError) as err:
+        return _fail(str(err))
+    try:
+        files = write_calibration(out_dir, result, header=(
+            f"{base.name} calibrated to {', '.join(args.logs)}",
+            f"by {_command_line(argv)}; fitted values are written in, everything else is BASE.",
+        ))
+    except OSError as err:
+        return _fail(f"--out: cannot write into {out_dir} ({err.strerror})")
+    r = result.report
+    print(f"calibrated {base.name} to {len(logs)} log(s): residual "
+          f"{r['residuals']['before']['all']['rms_over_floor']:.3g} -> "
+          f"{r['match']['rms_over_noise_floor']:.3g} x the encoder noise floor ({r['match']['verdict']})")
+    for name, p in r["parameters"].items():
+        unc = p["relative_uncertainty"]
+        print(f"  {name}: {p['start']:.6g} -> {p['fit']:.6g} {p['unit']}"
+              f"{f' (±{100 * unc:.2g} %)' if unc is not None else ''}")
+    print(f"results in {out_dir}/: {files['scenario']}, {files['report']}, {files['plots']}")
+    return EXIT_OK
+
+
+def _cmd_excite(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``mms-twin excite --scenario BASE --out PROFILE.csv``: a torque profile to record."""
+    from mms_twin.run.excite import excitation_profile, write_profile
+
+    base = _load(args.scenario)
+    if not args.duration >= 2.0:
+        return _fail(f"--duration: must be >= 2 s, got {args.duration}")
+    time, torque = excitation_profile(base, duration=args.duration)
+    try:
+        path = write_profile(args.out, time, torque)
+    except OSError as err:
+        return _fail(f"--out: cannot write {args.out} ({err.strerror})")
+    print(f"wrote {path}: {time.size} rows, {args.duration:g} s at {base.control_period:g} s, "
+          f"|torque| <= {abs(torque).max():.3g} N·m (limit {base.plant.torque_limit:g}); play it "
+          f"open loop, log time, motor{{i}}_torque, motor{{i}}_angle, load_angle, then "
+          f"mms-twin calibrate LOG --scenario {args.scenario}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mms-twin",
@@ -236,6 +292,23 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--write", action="store_true", help="write models/mms4.identified.json for scenarios to use")
     m.add_argument("--out", metavar="PATH", help="write the identification to PATH")
     p.set_defaults(func=_cmd_model)
+
+    p = sub.add_parser("calibrate", help="fit the twin to logs of a real machine (docs/calibration.md)")
+    p.add_argument("logs", nargs="+", metavar="LOG", help="Parquet or CSV log(s), fitted jointly")
+    p.add_argument("--scenario", required=True, metavar="BASE", help="scenario to start from (bounds, everything not fitted)")
+    p.add_argument("--fit", nargs="+", metavar="KEY", help="what to fit (default: the default set; 'default KEY' widens it)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/<base>-calibration)")
+    p.add_argument("--window", type=float, default=0.25, help="replay window, s (default 0.25)")
+    p.add_argument("--budget", type=float, default=4.0, help="replay seconds per evaluation (default 4)")
+    p.add_argument("--iterations", type=int, default=20, help="Levenberg-Marquardt iterations (default 20)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_cmd_calibrate)
+
+    p = sub.add_parser("excite", help="write a torque profile to record for calibration")
+    p.add_argument("--scenario", required=True, metavar="BASE")
+    p.add_argument("--out", required=True, metavar="PROFILE.csv")
+    p.add_argument("--duration", type=float, default=20.0, help="s (default 20)")
+    p.set_defaults(func=_cmd_excite)
 
     p = sub.add_parser("bench", help="physics and closed-loop speed on this machine, as ratios")
     p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per measurement")

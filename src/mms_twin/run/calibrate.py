@@ -1033,3 +1033,23 @@ def calibrate(
         measured=measured, windows=windows,
         sample_periods=[logs[w.log].sample_period for w in windows],
     )
+
+
+def load_base(path: str | Path) -> tuple[Scenario, dict[str, Any]]:
+    """BASE as a validated scenario and as its raw mapping (a TOML file, or a summary.json's
+    resolved scenario): the fitted values are written into the raw mapping, so
+    ``calibrated.toml`` keeps BASE's own keys and leaves its defaults implicit."""
+    import json
+    import tomllib
+
+    from mms_twin.run.scenario import load_scenario
+
+    scenario = load_scenario(path)  # raises ScenarioError with the usual one line
+    path = Path(path)
+    text = path.read_text(encoding="utf-8")
+    if path.suffix == ".json":
+        data = dict(json.loads(text)["scenario"])
+    else:
+        data = tomllib.loads(text)
+        data.setdefault("name", path.stem)
+    return scenario, data
