@@ -236,8 +236,7 @@ def _relative_errors(result, truth) -> dict[str, float]:
 def worn_fit(tmp_path_factory):
     truth, log = _machine_log(MACHINES["worn"], duration=6.0)
     base = parse_scenario(_base_raw(**NOISE))
-    result = calibrate([log], base, base_data=_base_raw(**NOISE), budget=3.0, max_iterations=8,
-                       quiet=True)
+    result = calibrate([log], base, base_data=_base_raw(**NOISE), max_iterations=8, quiet=True)
     return truth, result
 
 
@@ -255,9 +254,6 @@ def test_recovery_of_backlash_inertia_and_coulomb_friction(worn_fit):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="the load-side static friction and Stribeck velocity settle in a local "
-                   "minimum on the breakaway windows; the replay residual stays above 2x the "
-                   "noise floor (docs/calibration.md, 'Known limits')", strict=False)
 def test_replay_residual_within_twice_the_noise_floor(worn_fit):
     _, result = worn_fit
     assert result.report["match"]["rms_over_noise_floor"] <= 2.0

@@ -438,20 +438,40 @@ def _friction_shape(spec: Any, v: FloatArray) -> FloatArray:
         v / spec.smoothing_velocity)
 
 
+def _stribeck_fit(accel: FloatArray, velocity: FloatArray, rhs: FloatArray, spec: Any,
+                  known: FloatArray | None = None) -> tuple[FloatArray, float, float] | None:
+    """Least squares of rhs = J·a + b·v + C·f(v) [+ known], f BASE's friction shape per unit
+    Coulomb level (:func:`_friction_shape`: its static/coulomb ratio and Stribeck velocity
+    held); returns ((J, b, C, E = (Ts/Tc − 1)·C), vs, ssr), None unless J > 0 and C > 0.
+
+    The shape is held because these derivatives cannot resolve it: a free Stribeck term on a
+    grid of vs traded off against Coulomb and viscous friction and moved them 30–100 % off
+    (measured on the excitation logs); the replay fit resolves it instead."""
+    y = rhs - (0.0 if known is None else known)
+    a = np.column_stack([accel, velocity, _friction_shape(spec, velocity)])
+    coef, *_ = np.linalg.lstsq(a, y, rcond=None)
+    if not (coef[0] > 0 and coef[2] > 0):
+        return None
+    ratio = spec.static / spec.coulomb if spec.coulomb > 0 else 1.0
+    ssr = float(np.sum((a @ coef - y) ** 2))
+    return np.array([coef[0], coef[1], coef[2], (ratio - 1.0) * coef[2]]), spec.stribeck_velocity, ssr
+
+
 def regression_start(logs: Sequence[MachineLog], base: Scenario, *, alpha: float,
                      offsets: FloatArray, half_width: int = 12) -> tuple[dict[str, float], list[str]]:
     """Equation-error estimates that start the replay fit near the answer (cheap: no replay).
 
-    Derivatives are Savitzky–Golay fits (cubic, 2·half_width+1 samples) of the encoder angles.
+    Derivatives are Savitzky–Golay fits (cubic, 2·half_width+1 samples) of the encoder angles;
+    friction is BASE's Stribeck law with its shape held, C·f(v) + b·v (:func:`_stribeck_fit`).
 
+    - Pinion i inside its gap (|z_i − c_i| < 0.6·α, away from the flanks): free flight,
+      τ_i = J_m·φ̈_i + friction_motor(φ̇_i): J_m, b_m, C_m.
     - Meshes closed (every |z_i − c_i| ≥ 0.8·α, away from flank changes): the train is rigid,
-      J·θ̈ = n·Στ_i − b·θ̇ − C_l·f_l(θ̇) − N·n·C_m·f_m(n·θ̇), J = J_l + N·n²·J_m,
-      b = b_l + N·n²·b_m, f the friction shapes of BASE per unit Coulomb level: linear least
-      squares for (J, b, C), with C the load-referred Coulomb total split in BASE's proportion.
-    - Pinion i inside its gap (|z_i − c_i| < 0.6·α): free flight,
-      J_m·φ̈_i = τ_i − b_m·φ̇_i − C_m·f_m(φ̇_i): least squares for (J_m, b_m, C_m).
+      n·Στ_i = J·θ̈ + friction_load(θ̇) + N·n·friction_motor(n·θ̇), J = J_l + N·n²·J_m,
+      b = b_l + N·n²·b_m, the motor part from the free flight (or BASE): J_l, b_l, C_l.
 
-    Returns scenario-key values for what could be estimated, and notes.
+    Returns scenario-key values (``viscous_{side}_total`` for the merged coordinates) for what
+    could be estimated, and notes.
     """
     from scipy.signal import savgol_filter
 
@@ -459,10 +479,8 @@ def regression_start(logs: Sequence[MachineLog], base: Scenario, *, alpha: float
     g = cfg.geometry
     n = g.gear_ratio
     fm, fl = cfg.friction_motor, cfg.friction_load
-    rigid_rows: list[FloatArray] = []
-    rigid_rhs: list[FloatArray] = []
-    free_rows: list[FloatArray] = []
-    free_rhs: list[FloatArray] = []
+    rigid: list[FloatArray] = []
+    free: list[FloatArray] = []
     width = 2 * half_width + 1
     edge = half_width + 2
     for log in logs:
@@ -484,61 +502,58 @@ def regression_start(logs: Sequence[MachineLog], base: Scenario, *, alpha: float
         steady[:edge] = steady[-edge:] = False
         rows = closed.all(axis=1) & steady
         if rows.any():
-            v = th_v[rows]
-            shape = fl.coulomb * _friction_shape(fl, v) if fl.model != "none" else 0 * v
-            shape = shape + (N_MOTORS * n * fm.coulomb * _friction_shape(fm, n * v)
-                             if fm.model != "none" else 0 * v)
-            rigid_rows.append(np.column_stack([th_a[rows], v, shape]))
-            rigid_rhs.append(n * log.motor_torque[rows].sum(axis=1))
+            rigid.append(np.column_stack([th_a[rows], th_v[rows], n * log.motor_torque[rows].sum(axis=1)]))
         for i in range(N_MOTORS):
             inside = np.abs(z[:, i]) < 0.6 * alpha
-            free = inside.copy()
+            ok = inside.copy()
             for k in np.flatnonzero(np.diff(inside.astype(int)) != 0):
-                free[max(0, k - edge):k + edge + 1] = False
-            free[:edge] = free[-edge:] = False
-            if free.any() and fm.model != "none":
-                v = ph_v[free, i]
-                free_rows.append(np.column_stack([ph_a[free, i], v, _friction_shape(fm, v)]))
-                free_rhs.append(log.motor_torque[free, i])
+                ok[max(0, k - edge):k + edge + 1] = False
+            ok[:edge] = ok[-edge:] = False
+            if ok.any():
+                free.append(np.column_stack([ph_a[ok, i], ph_v[ok, i], log.motor_torque[ok, i]]))
     out: dict[str, float] = {}
     notes: list[str] = []
     min_rows = 200
-    if free_rows and sum(r.shape[0] for r in free_rows) >= min_rows:
-        a, b = np.vstack(free_rows), np.concatenate(free_rhs)
-        (j_m, b_m, c_m), *_ = np.linalg.lstsq(a, b, rcond=None)
-        if j_m > 0 and c_m > 0:
+    motor_law: tuple[FloatArray, float] | None = None
+    if fm.model != "none" and free and sum(r.shape[0] for r in free) >= min_rows:
+        d = np.vstack(free)
+        fit = _stribeck_fit(d[:, 0], d[:, 1], d[:, 2], fm)
+        if fit is not None:
+            (j_m, b_m, c_m, e_m), vs_m, _ = fit
+            motor_law = (np.array([b_m, c_m, e_m]), vs_m)
             out["plant.geometry.motor_inertia"] = float(j_m)
             out["plant.friction_motor.coulomb"] = float(c_m)
             if b_m > 0:
                 out["viscous_motor_total"] = float(b_m)
             notes.append(f"motor inertia and friction start from free flight in the gap "
-                         f"({a.shape[0]} samples)")
-    else:
+                         f"({d.shape[0]} samples)")
+    if motor_law is None:
         notes.append("no free flight in the gap long enough: motor parameters start at BASE")
-    if rigid_rows and sum(r.shape[0] for r in rigid_rows) >= min_rows:
-        a, b = np.vstack(rigid_rows), np.concatenate(rigid_rhs)
-        (j_tot, b_tot, c_scale), *_ = np.linalg.lstsq(a, b, rcond=None)
+    if fl.model != "none" and rigid and sum(r.shape[0] for r in rigid) >= min_rows:
+        d = np.vstack(rigid)
+        v_m = n * d[:, 1]
         j_m = out.get("plant.geometry.motor_inertia", g.motor_inertia)
-        j_l = j_tot - N_MOTORS * n * n * j_m
-        if j_l > 0:
-            out["plant.geometry.load_inertia"] = float(j_l)
-        if c_scale > 0:
-            c_m = out.get("plant.friction_motor.coulomb")
-            if c_m is not None and fm.coulomb > 0:
-                # the motor share is known from free flight: the rest is the load's
-                c_load = c_scale * fl.coulomb + c_scale * N_MOTORS * n * fm.coulomb - N_MOTORS * n * c_m
-                if c_load > 0:
-                    out["plant.friction_load.coulomb"] = float(c_load)
-            else:
-                out["plant.friction_load.coulomb"] = float(c_scale * fl.coulomb)
-                if fm.model != "none":
-                    out["plant.friction_motor.coulomb"] = float(c_scale * fm.coulomb)
-        b_m = out.get("viscous_motor_total", fm.viscous + g.motor_damping)
-        b_l = b_tot - N_MOTORS * n * n * b_m
-        if b_l > 0:
-            out["viscous_load_total"] = float(b_l)
-        notes.append(f"load inertia and friction start from rigid motion ({a.shape[0]} samples)")
-    else:
+        if motor_law is not None:
+            (b_m, c_m, e_m), vs_m = motor_law
+            t_m = np.tanh(v_m / fm.smoothing_velocity)
+            motor = b_m * v_m + c_m * t_m + e_m * np.exp(-(v_m / vs_m) ** 2) * t_m
+        elif fm.model != "none":
+            t_m = np.tanh(v_m / fm.smoothing_velocity)
+            motor = (fm.viscous + g.motor_damping) * v_m + fm.coulomb * (
+                1 + (fm.static / fm.coulomb - 1) * np.exp(-(v_m / fm.stribeck_velocity) ** 2)) * t_m
+        else:
+            motor = g.motor_damping * v_m
+        fit = _stribeck_fit(d[:, 0], d[:, 1], d[:, 2], fl, known=N_MOTORS * n * motor)
+        if fit is not None:
+            (j_tot, b_l, c_l, e_l), vs_l, _ = fit
+            j_l = j_tot - N_MOTORS * n * n * j_m
+            if j_l > 0:
+                out["plant.geometry.load_inertia"] = float(j_l)
+            out["plant.friction_load.coulomb"] = float(c_l)
+            if b_l > 0:
+                out["viscous_load_total"] = float(b_l)
+            notes.append(f"load inertia and friction start from rigid motion ({d.shape[0]} samples)")
+    if "plant.friction_load.coulomb" not in out:
         notes.append("too little rigid motion: load parameters start at BASE")
     return out, notes
 
@@ -666,6 +681,7 @@ class _Replay:
             bumped = self.adjust.copy()
             bumped[:, 1] += velocity_step
             moved = self.simulate(scenario, bumped)
+            previous = self.adjust.copy()
             for j, w in enumerate(self.windows):
                 if base[j] is None or moved[j] is None:
                     continue
@@ -681,6 +697,16 @@ class _Replay:
                 delta[0] = float(np.clip(delta[0], -20 * self.floors.load, 20 * self.floors.load))
                 delta[1] = float(np.clip(delta[1], -0.05, 0.05))
                 self.adjust[j] += delta
+            # keep a window's update only where it lowered that window's residual (the
+            # replay is nonlinear in its start state near a stick or a flank change)
+            trial = self.simulate(scenario)
+            for j, w in enumerate(self.windows):
+                if base[j] is None:
+                    continue
+                old_ssr = float(np.sum(self._window_residual(w, base[j]) ** 2))
+                new_ssr = float(np.sum(self._window_residual(w, trial[j]) ** 2))
+                if not new_ssr < old_ssr:
+                    self.adjust[j] = previous[j]
 
     def residual(self, scenario: Scenario | None) -> FloatArray:
         """Stacked residual in noise-floor units (module notes); large for invalid/diverged."""
@@ -769,8 +795,8 @@ def calibrate(
     *,
     base_data: Mapping[str, Any] | None = None,
     fit: Sequence[str] | None = None,
-    window: float = 0.25,
-    budget: float = 4.0,
+    window: float = 0.1,
+    budget: float = 3.0,
     max_iterations: int = 20,
     fd_step: float = 1.0e-3,
     rounds: int = 2,
@@ -791,7 +817,9 @@ def calibrate(
     fit : sequence of str, optional
         ``--fit`` keys (:func:`resolve_fit`).
     window : float
-        Replay window, s: each starts from the measured state.
+        Replay window, s: each starts from the measured state. Short windows keep the
+        residual nearly quadratic in the parameters (measured: 0.25 s windows stopped in a
+        local minimum at 19x the noise floor where 0.1 s windows reached 1.9x, same log).
     budget : float
         Replay seconds per evaluation: the most telling windows up to this total.
     max_iterations : int
@@ -844,9 +872,11 @@ def calibrate(
     estimates, regression_notes = regression_start(logs, base, alpha=alpha_start, offsets=offset)
     start_notes: dict[str, str] = {}
     for p in params:
+        side = "motor" if "friction_motor" in p.name or "motor_damping" in p.name else "load"
         if len(p.keys) > 1:  # a merged viscous + damping pair
-            side = "motor" if "motor" in p.name else "load"
             value = estimates.get(f"viscous_{side}_total")
+        elif p.relative_to is not None:  # static, searched as a ratio to coulomb
+            value = estimates.get(f"static_ratio_{side}")
         else:
             value = estimates.get(p.keys[0])
         if value is not None and p.lower < value < p.upper:
