@@ -289,3 +289,47 @@ def test_cli_writes_a_calibrated_scenario_that_runs_and_a_report(worn_fit, tmp_p
     assert set(report["residuals"]) == {"before", "after"}
     assert {"load_angle", "z1", "z4"} <= set(report["residuals"]["after"])
     assert (tmp_path / "fit.png").stat().st_size > 0 and (tmp_path / "worst_window.png").is_file()
+
+
+@pytest.mark.slow
+def test_logs_of_the_excitation_identify_better_than_a_plain_sine():
+    """The same machine, the same duration, the same fit budget: the excitation profile's log
+    gives smaller parameter errors than a common sine of a similar torque level."""
+    machine = {"plant.geometry.circular_backlash": 0.4e-3, "plant.geometry.load_inertia": 0.8,
+               "plant.friction_load.coulomb": 0.56, "plant.friction_load.static": 0.84,
+               "plant.friction_motor.coulomb": 0.03, "plant.friction_motor.static": 0.045}
+    base = parse_scenario(_base_raw(**NOISE))
+    worst = {}
+    for profile in ("excite", "sine"):
+        truth, log = _machine_log(machine, duration=4.0, profile=profile)
+        result = calibrate([log], base, base_data=_base_raw(**NOISE), budget=1.5,
+                           max_iterations=4, rounds=1, quiet=True)
+        errors = _relative_errors(result, truth)
+        errors["motor_inertia"] = (result.scenario.plant.geometry.motor_inertia
+                                   / truth.plant.geometry.motor_inertia - 1)
+        worst[profile] = max(abs(e) for e in errors.values())
+    assert worst["excite"] < worst["sine"], worst
+
+
+@pytest.mark.slow
+def test_a_log_of_the_lumped_plant_converges_and_reports_the_mismatch(tmp_path):
+    """Model mismatch is reported, not hidden: the twin fitted to the paper's dead-zone model."""
+    from mms_twin.io.calibration_files import write_calibration
+
+    lumped = parse_scenario(_base_raw(**NOISE, **{"plant.kind": "lumped"}))
+    t, tau = excitation_profile(lumped, duration=3.0)
+    log = record_log(lumped, t, tau, source="lumped.log")
+    base = parse_scenario(_base_raw(**NOISE))
+    result = calibrate([log], base, base_data=_base_raw(**NOISE), budget=1.0, max_iterations=3,
+                       rounds=1, quiet=True)
+    write_calibration(tmp_path, result)
+    report = json.loads((tmp_path / "calibration.json").read_text())
+    opt = report["optimizer"]
+    assert opt["termination"] and opt["cost_final"] <= opt["cost_start"]
+    assert math.isfinite(opt["cost_final"])
+    match = report["match"]
+    assert match["rms_over_noise_floor"] == pytest.approx(
+        report["residuals"]["after"]["all"]["rms_over_floor"])
+    assert match["verdict"]
+    assert report["residuals"]["after"]["all"]["rms_over_floor"] <= (
+        report["residuals"]["before"]["all"]["rms_over_floor"])
