@@ -203,6 +203,8 @@ def _cmd_calibrate(args: argparse.Namespace, argv: Sequence[str]) -> int:
                            budget=args.budget, max_iterations=args.iterations, quiet=args.quiet)
     except (LogError, CalibrationError) as err:
         return _fail(str(err))
+    except KeyboardInterrupt:
+        return _fail("calibrate: interrupted; nothing was written", 130)
     try:
         files = write_calibration(out_dir, result, header=(
             f"{base.name} calibrated to {', '.join(args.logs)}",

@@ -856,9 +856,10 @@ def calibrate(
         alphas.append(a)
         offsets.append(c)
     alpha_all = np.concatenate(alphas)
-    offset = np.nanmedian(np.vstack(offsets), axis=0) if np.isfinite(np.vstack(offsets)).any(axis=0).all() \
-        else np.zeros(N_MOTORS)
-    offset = np.nan_to_num(offset)
+    stacked = np.vstack(offsets)
+    # per motor: the median over the logs that show both flanks; 0 (mid-gap at zero) otherwise
+    offset = np.array([float(np.median(col[np.isfinite(col)])) if np.isfinite(col).any() else 0.0
+                       for col in stacked.T])
     starts = {p.name: p.base for p in params}
     backlash_note = "BASE value (the logs do not press every pinion on both flanks)"
     for p in params:
@@ -932,23 +933,32 @@ def calibrate(
                   " x noise floor")
     solver_log = io.StringIO()
     result = None
-    for round_ in range(rounds):
-        # nuisance states at the current parameters, then the parameters at those states
-        if round_ > 0:
-            replay.refine_states(scenario_at(values_of(pdict.as_vector())) or start_scenario)
-            progress.line(f"round {round_ + 1}/{rounds}: window start states refined")
-        iterations_now = max_iterations if round_ == 0 else max(2, max_iterations // 2)
-        pdict, result = sysid.optimize(
-            pdict, residual_fn, optimizer="mujoco", verbose=False, max_iters=iterations_now,
-            eps=fd_step, output=solver_log, iter_callback=on_iteration,
-            # columns scaled by their norms (the coordinates' sensitivities differ by 10^4), and
-            # a regulariser that grows x10 per rejected step: the default x1.26 from zero
-            # spends tens of replays per rejection on this ill-conditioned problem (measured)
-            x_scale="jac", mu_min=1.0e-3, mu_factor=10.0,
-        )
-        pdict = pdict.copy()
-        for p_ in pdict.values():  # the next round starts where this one ended
-            p_.nominal = p_.value.copy()
+    # the toolbox warns through absl when a coordinate starts on a bound (a static ratio of 1
+    # is one by design); the progress lines say what matters, so only its errors pass
+    from absl import logging as absl_logging
+
+    verbosity = absl_logging.get_verbosity()
+    absl_logging.set_verbosity(absl_logging.ERROR)
+    try:
+        for round_ in range(rounds):
+            # nuisance states at the current parameters, then the parameters at those states
+            if round_ > 0:
+                replay.refine_states(scenario_at(values_of(pdict.as_vector())) or start_scenario)
+                progress.line(f"round {round_ + 1}/{rounds}: window start states refined")
+            iterations_now = max_iterations if round_ == 0 else max(2, max_iterations // 2)
+            pdict, result = sysid.optimize(
+                pdict, residual_fn, optimizer="mujoco", verbose=False, max_iters=iterations_now,
+                eps=fd_step, output=solver_log, iter_callback=on_iteration,
+                # columns scaled by their norms (the coordinates' sensitivities differ by 10^4), and
+                # a regulariser that grows x10 per rejected step: the default x1.26 from zero
+                # spends tens of replays per rejection on this ill-conditioned problem (measured)
+                x_scale="jac", mu_min=1.0e-3, mu_factor=10.0,
+            )
+            pdict = pdict.copy()
+            for p_ in pdict.values():  # the next round starts where this one ended
+                p_.nominal = p_.value.copy()
+    finally:
+        absl_logging.set_verbosity(verbosity)
     x_opt = np.asarray(pdict.as_vector(), dtype=np.float64)
     fitted_values = values_of(x_opt)
     fitted = scenario_at(fitted_values)
