@@ -341,25 +341,44 @@ def _slope(y: FloatArray, k: int, half: int, dt: float) -> float:
     return float(coef[1])
 
 
-def _window_score(log: MachineLog, start: int, stop: int, gear_ratio: float) -> float:
-    """How much a window shows: gap crossings (sign changes of z_i about its middle), load
-    velocity reversals and torque variation, each normalised (ours, a heuristic)."""
-    z = log.motor_angles[start:stop] / gear_ratio - log.load_angle[start:stop, None]
-    z = z - np.median(z, axis=0)
-    crossings = float(np.sum(np.abs(np.diff(np.sign(z), axis=0)) > 0))
+def _flank_changes(z: FloatArray, alpha: float) -> FloatArray:
+    """Per motor, how often z_i goes from one flank to the other (|z| > α/2 on each side, the
+    band between ignored, so encoder noise on a resting flank counts nothing); shape (4,)."""
+    state = np.where(z > 0.5 * alpha, 1, np.where(z < -0.5 * alpha, -1, 0))
+    out = np.zeros(z.shape[1])
+    for i in range(z.shape[1]):
+        s = state[:, i][state[:, i] != 0]
+        out[i] = float(np.sum(s[1:] != s[:-1])) if s.size > 1 else 0.0
+    return out
+
+
+def _window_score(log: MachineLog, start: int, stop: int, gear_ratio: float, alpha: float,
+                  offsets: FloatArray) -> float:
+    """How much a window shows (ours, a heuristic): 1 per pinion that changes flank (a crossing
+    carries the backlash), 2 more when some but not all do (a pinion alone in free flight
+    separates motor from load parameters), up to 1 for load velocity reversals, and the torque
+    variation relative to the log's."""
+    z = log.motor_angles[start:stop] / gear_ratio - log.load_angle[start:stop, None] - offsets
+    crossed = _flank_changes(z, alpha) > 0
     v = np.diff(log.load_angle[start:stop])
-    reversals = float(np.sum(np.abs(np.diff(np.sign(v[np.abs(v) > 0]))) > 0))
+    moving = v[np.abs(v) > 0]
+    reversals = float(np.sum(np.diff(np.sign(moving)) != 0)) if moving.size > 1 else 0.0
     tau = log.motor_torque[start:stop]
-    return crossings + 0.2 * reversals + float(np.std(tau)) / (float(np.std(log.motor_torque)) + 1e-12)
+    return (float(crossed.sum()) + (2.0 if 0 < crossed.sum() < crossed.size else 0.0)
+            + min(1.0, 0.2 * reversals)
+            + float(np.std(tau)) / (float(np.std(log.motor_torque)) + 1e-12))
 
 
 def make_windows(
     logs: Sequence[MachineLog], *, window: float, budget: float, gear_ratio: float,
-    velocity_half_width: int = 8,
+    alpha: float, offsets: FloatArray | None = None, velocity_half_width: int = 8,
 ) -> list[Window]:
-    """Non-overlapping windows of ``window`` s from every log, the most telling first (round
-    robin over logs), until ``budget`` s of replay; each re-initialised from the measured state
-    (angles as read + half a count, velocities from local quadratic fits)."""
+    """Non-overlapping windows of ``window`` s from every log, the most telling first
+    (:func:`_window_score`, round robin over logs), until ``budget`` s of replay; each
+    re-initialised from the measured state (angles as read, velocities from local quadratic
+    fits or the log's velocity columns). ``alpha`` is the half free play, rad, and ``offsets``
+    the z_i encoder offsets the scores use."""
+    offsets = np.zeros(N_MOTORS) if offsets is None else offsets
     per_log: list[list[tuple[float, int, int]]] = []
     for j, log in enumerate(logs):
         dt = log.sample_period
@@ -367,7 +386,7 @@ def make_windows(
         first = velocity_half_width
         cands = []
         for start in range(first, log.n_samples - n, n):
-            cands.append((_window_score(log, start, start + n + 1, gear_ratio), j, start))
+            cands.append((_window_score(log, start, start + n + 1, gear_ratio, alpha, offsets), j, start))
         if not cands and log.n_samples > first + 2:
             cands.append((0.0, j, first))
         cands.sort(reverse=True)
@@ -883,7 +902,8 @@ def calibrate(
         if value is not None and p.lower < value < p.upper:
             starts[p.name] = value
             start_notes[p.name] = "equation-error regression (regression_start)"
-    windows = make_windows(logs, window=window, budget=budget, gear_ratio=n)
+    windows = make_windows(logs, window=window, budget=budget, gear_ratio=n, alpha=alpha_start,
+                           offsets=offset)
     replay = _Replay(logs, windows, base, offset)
     progress.line(f"{len(params)} parameters, {len(windows)} windows of {window:g} s "
                   f"({replay.sim_seconds:.2f} s of replay per evaluation) from {len(logs)} log(s)")
