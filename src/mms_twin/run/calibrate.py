@@ -818,7 +818,7 @@ def calibrate(
     budget: float = 3.0,
     max_iterations: int = 20,
     fd_step: float = 1.0e-3,
-    rounds: int = 2,
+    rounds: int = 4,
     quiet: bool = False,
     stream: TextIO | None = None,
 ) -> CalibrationResult:
@@ -847,7 +847,9 @@ def calibrate(
         Finite-difference step in ln p.
     rounds : int
         Alternations of (refine the windows' start states, fit the parameters); the later
-        rounds get half the iterations.
+        rounds get a third of the iterations. The states absorb part of a parameter error, so
+        each refinement lets the next round move on (measured: the cost fell 20 % at each
+        refinement after the search had stalled).
     quiet : bool
         No progress lines.
     stream : text stream, optional
@@ -965,7 +967,7 @@ def calibrate(
             if round_ > 0:
                 replay.refine_states(scenario_at(values_of(pdict.as_vector())) or start_scenario)
                 progress.line(f"round {round_ + 1}/{rounds}: window start states refined")
-            iterations_now = max_iterations if round_ == 0 else max(2, max_iterations // 2)
+            iterations_now = max_iterations if round_ == 0 else max(2, max_iterations // 3)
             pdict, result = sysid.optimize(
                 pdict, residual_fn, optimizer="mujoco", verbose=False, max_iters=iterations_now,
                 eps=fd_step, output=solver_log, iter_callback=on_iteration,
