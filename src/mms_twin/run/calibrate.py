@@ -857,6 +857,9 @@ def calibrate(
     """
     import mujoco.sysid as sysid
 
+    if not hasattr(sysid, "optimize"):  # the package swallows its missing extras on import
+        raise CalibrationError("calibrate: mujoco.sysid is not usable (its extras are missing); "
+                               "install them with pip install \"mms-twin[calibrate]\"")
     started = _time.perf_counter()
     progress = _Progress(stream, quiet)
     raw = dict(base_data) if base_data is not None else base.model_dump(mode="json")
