@@ -259,6 +259,7 @@ def _readme_snippet() -> str:
     return section.split("```python\n", 1)[1].split("```", 1)[0]
 
 
+@pytest.mark.slow
 def test_the_readme_example_runs_as_written(tmp_path):
     import os
     import subprocess

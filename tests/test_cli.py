@@ -404,6 +404,7 @@ def test_validate_refuses_a_bad_file_with_exit_2(tmp_path):
 # --- compare -------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_compare_writes_json_markdown_and_plots(tmp_path):
     path = write_scenario(tmp_path, "tiny", duration=0.3, recording=False)
     out = tmp_path / "cmp"
@@ -429,6 +430,7 @@ def test_compare_writes_json_markdown_and_plots(tmp_path):
     assert "comparison.json" in stdout
 
 
+@pytest.mark.slow
 def test_compare_over_seeds_averages_each_controllers_runs(tmp_path):
     path = write_scenario(tmp_path, "tiny", duration=0.3, recording=False, noise=True)
     out = tmp_path / "cmp"

@@ -156,6 +156,7 @@ def _default_design_model():
 @settings(max_examples=70, deadline=None, derandomize=True, database=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much, HealthCheck.data_too_large])
 @given(scenarios())
+@pytest.mark.slow
 def test_validate_accepts_exactly_what_run_runs(example):
     data, changed = example
     with tempfile.TemporaryDirectory() as tmp:

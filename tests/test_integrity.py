@@ -422,6 +422,7 @@ def test_bad_input_and_environment_exit_2_with_one_line(case, tmp_path, no_simul
         assert stdout == "", "arguments are checked before anything is printed"
 
 
+@pytest.mark.slow
 def test_an_unreachable_scheduler_is_exit_2_with_one_line(tmp_path):
     path = write_scenario(tmp_path, duration=0.2)
     with socket.socket() as s:
@@ -490,6 +491,7 @@ def test_sigterm_in_the_loop_is_143_and_keeps_partial_results_like_sigint(tmp_pa
     assert hidden_leftovers(tmp_path / "out") == [] and hidden_leftovers(tmp_path) == []
 
 
+@pytest.mark.slow
 def test_sigterm_to_the_console_script_gives_143_and_the_partial_files(tmp_path):
     path = write_scenario(tmp_path, duration=300.0, recording=True)
     out = tmp_path / "out"

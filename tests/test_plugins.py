@@ -67,6 +67,7 @@ def _one_line(stderr: str) -> str:
 # --- the example, from outside ------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_the_example_plugin_runs_and_compares_from_another_directory(tmp_path):
     work = tmp_path / "elsewhere"
     work.mkdir()
@@ -117,6 +118,7 @@ def test_a_plugin_named_in_the_scenario_gets_its_table(tmp_path, monkeypatch):
         pq.read_table(tmp_path / "soft" / "trace.parquet"))
 
 
+@pytest.mark.slow
 def test_an_installed_entry_point_is_a_controller_name(tmp_path):
     site = tmp_path / "site"
     dist = site / "my_pd-0.1.dist-info"

@@ -228,6 +228,7 @@ def _wait_rows(out: Path, n: int, proc: subprocess.Popen, timeout: float = 120.0
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, signal.SIGTERM])
+@pytest.mark.slow
 def test_an_interrupted_sweep_resumes_with_only_the_missing_runs(tmp_path, sig):
     text = SWEEP.replace("[0.1, 0.2]", "[0.1, 0.15, 0.2]")
     base = BASE.replace('kind = "lumped"', 'kind = "twin"').replace("duration = 0.3", "duration = 0.5")
@@ -263,6 +264,7 @@ def _always_die() -> None:
     os._exit(9)
 
 
+@pytest.mark.slow
 def test_a_lost_local_worker_is_replaced_and_its_runs_done(tmp_path):
     marker = str(tmp_path / "marker")
     tasks = {k: (marker, k) for k in range(4)}
@@ -272,6 +274,7 @@ def test_a_lost_local_worker_is_replaced_and_its_runs_done(tmp_path):
     assert isinstance(lost["a"], WorkerLost) and "died" in lost["a"].message
 
 
+@pytest.mark.slow
 def test_local_processes_and_a_dask_cluster_give_bit_identical_metrics(tmp_path):
     distributed = pytest.importorskip("distributed")
     sweep = load_sweep(write_sweep(tmp_path, SWEEP.replace("seeds = 2", "seeds = 1")))
@@ -332,6 +335,7 @@ def test_a_two_axis_sweep_gets_heatmaps_per_controller_and_a_one_axis_sweep_line
     assert paths["rms_error"].stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_an_unreachable_scheduler_is_exit_2_in_one_line(tmp_path, capsys):
     pytest.importorskip("distributed")
     path = write_sweep(tmp_path, SWEEP.replace("seeds = 2", "seeds = 1").replace("[0.1, 0.2]", "[0.1]"))
