@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-gymnasium = pytest.importorskip("gymnasium")
+import gymnasium  # in the test extra: missing, it must fail, not skip
 
 import mms_twin  # noqa: E402
 from mms_twin.run.gym_env import OBSERVATION_NAMES, MMSTwinEnv  # noqa: E402

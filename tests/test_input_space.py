@@ -28,7 +28,7 @@ from typing import Any
 
 import pytest
 
-hypothesis = pytest.importorskip("hypothesis")  # in the test extra; a clear skip reason otherwise
+import hypothesis  # in the test extra: missing, it must fail, not skip
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 

@@ -276,7 +276,7 @@ def test_a_lost_local_worker_is_replaced_and_its_runs_done(tmp_path):
 
 @pytest.mark.slow
 def test_local_processes_and_a_dask_cluster_give_bit_identical_metrics(tmp_path):
-    distributed = pytest.importorskip("distributed")
+    import distributed  # in the test extra: missing, it must fail, not skip
     sweep = load_sweep(write_sweep(tmp_path, SWEEP.replace("seeds = 2", "seeds = 1")))
     quiet_run(sweep, tmp_path / "inline", jobs=1)
     quiet_run(sweep, tmp_path / "pool", jobs=2)
@@ -337,7 +337,7 @@ def test_a_two_axis_sweep_gets_heatmaps_per_controller_and_a_one_axis_sweep_line
 
 @pytest.mark.slow
 def test_an_unreachable_scheduler_is_exit_2_in_one_line(tmp_path, capsys):
-    pytest.importorskip("distributed")
+    import distributed  # noqa: F401 - in the test extra: missing, it must fail, not skip
     path = write_sweep(tmp_path, SWEEP.replace("seeds = 2", "seeds = 1").replace("[0.1, 0.2]", "[0.1]"))
     import dask
 

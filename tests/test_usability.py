@@ -234,8 +234,7 @@ def test_every_parquet_field_carries_a_unit(pid_noisy_run):
 
 def test_the_recording_carries_scenario_controller_and_metrics(pid_noisy_run):
     rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
-    if rerun is None:
-        pytest.skip("no `rerun` executable")
+    assert rerun is not None, "no `rerun` executable (it ships with rerun-sdk)"
     proc = subprocess.run([rerun, "rrd", "print", "-v", str(pid_noisy_run / "recording.rrd")],
                           capture_output=True, text=True, env=ENV, timeout=120)
     assert proc.returncode == 0, proc.stderr
@@ -388,9 +387,7 @@ def test_render_shows_the_whole_train(tmp_path):
     env = {k: v for k, v in ENV.items() if k != "DISPLAY"}  # headless: the command picks EGL itself
     proc = subprocess.run([*console_script(), "model", "render", "--out", str(path)], capture_output=True,
                           text=True, env=env, timeout=300)
-    if proc.returncode == 2 and "OpenGL" in proc.stderr:
-        pytest.skip(proc.stderr.strip())
-    assert proc.returncode == 0, proc.stderr
+    assert proc.returncode == 0, proc.stderr  # Mesa's EGL ships with the machine (.ci/run checks it)
     image = imread(path)
     h, w = image.shape[:2]
     strip = image[:, int(0.45 * w):int(0.55 * w), :3].max(axis=(1, 2))  # the column through pinions 2 and 4
