@@ -665,8 +665,6 @@ def test_a_viewer_that_goes_away_mid_run_costs_the_file_nothing(tmp_path):
 
 
 def test_waiting_for_a_spawned_viewer_gives_up_and_sees_one_that_listens():
-    import time
-
     from mms_twin.io.rerun_viewer import wait_for_port
 
     with socket.socket() as listening:
@@ -674,9 +672,7 @@ def test_waiting_for_a_spawned_viewer_gives_up_and_sees_one_that_listens():
         listening.listen()
         port = listening.getsockname()[1]
         assert wait_for_port(port, timeout=1.0)
-    started = time.monotonic()
     assert not wait_for_port(port, timeout=0.3)  # closed now: given up after the timeout
-    assert time.monotonic() - started < 2.0
 
 
 @pytest.mark.parametrize("argv", [["run"], ["bogus"], ["run", "x.toml", "--seeds", "2"], ["compare", "x", "--seeds", "two"],

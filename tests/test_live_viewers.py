@@ -163,9 +163,7 @@ def test_spawn_opens_the_viewer_on_a_display_and_streams_to_it(tmp_path):
 def test_spawn_without_a_display_gives_up_at_once_and_the_run_goes_on(tmp_path):
     env = {k: v for k, v in ENV.items() if k not in {"DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"}}
     out = tmp_path / "run"
-    started = time.monotonic()
     proc = mms_twin("run", short_scenario(tmp_path), "--out", out, "--spawn", "--quiet", env=env)
-    elapsed = time.monotonic() - started
     # results complete, a live stream failed: exit 2 (docs/contracts.md), said once, recorded
     assert proc.returncode == 2, proc.stderr
     warnings = [line for line in proc.stderr.splitlines() if "--spawn" in line]
@@ -175,8 +173,8 @@ def test_spawn_without_a_display_gives_up_at_once_and_the_run_goes_on(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert [e["sink"] for e in summary["sink_errors"]] == ["live stream"]
     assert summary["termination"] == "completed"
-    # not a 30 s flush timeout: the run costs what a run without --spawn costs, plus seconds
-    assert elapsed < 60, f"took {elapsed:.0f} s"
+    # it was the viewer's own exit that gave it up (not a time-out): its reason is in the line
+    assert "exited at start" in warnings[0], warnings[0]
 
 
 def test_web_serves_the_viewer_and_the_run_until_interrupted(tmp_path, headless_viewer):
