@@ -145,3 +145,28 @@ def test_workers_and_their_server_exit_when_the_sweep_process_is_killed(tmp_path
         time.sleep(0.05)
     assert not any(map(_alive, workers)), "orphaned workers still run their tasks"
     assert not _alive(server), "the fork server outlived its parent"
+
+
+
+_PRELOAD_PROBE = """
+import sys, threading
+from mms_twin.run import executor
+
+done = list(executor.map_unordered(abs, {{k: (-k,) for k in range(2)}}, jobs={jobs},
+                                   preload=("matplotlib.figure",)))
+left = [t.name for t in threading.enumerate()].count(executor.PRELOAD_THREAD)
+print(len(done), "matplotlib.figure" in sys.modules, left)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_the_caller_imports_its_report_modules_while_the_workers_run(jobs):
+    # a fresh interpreter: this one may have imported matplotlib already
+    env = {**os.environ, "PYTHONPATH": str(Path(executor.__file__).parents[2])}
+    out = subprocess.run([sys.executable, "-c", _PRELOAD_PROBE.format(jobs=jobs)], capture_output=True,
+                         text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stderr
+    # with workers, imported on a thread meanwhile and the thread joined when the map ends; in
+    # this process (jobs 1) there is no waiting to fill, so nothing is imported
+    assert out.stdout.split() == ["2", str(jobs > 1), "0"]

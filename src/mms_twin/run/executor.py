@@ -24,16 +24,19 @@ its own model; only those dicts and the results (summaries, result rows) travel.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
+import importlib
 import multiprocessing
 import os
 import signal
+import sys
 import threading
-from collections.abc import Callable, Hashable, Iterator, Mapping
+from collections.abc import Callable, Hashable, Iterator, Mapping, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
-__all__ = ["SCHEDULER_TIMEOUT", "WorkerLost", "map_unordered", "start_local_workers", "worker_server_pid"]
+__all__ = ["PRELOAD_THREAD", "SCHEDULER_TIMEOUT", "WorkerLost", "map_unordered", "start_local_workers", "worker_server_pid"]
 
 SCHEDULER_TIMEOUT = 5.0
 """s, how long ``--scheduler`` tries to reach the Dask scheduler before giving up (exit 2)."""
@@ -188,6 +191,35 @@ def _dask(
             raise
 
 
+PRELOAD_THREAD = "mms-twin-preload"
+"""The name of the thread that imports :func:`map_unordered`'s ``preload`` modules."""
+
+
+def _import_all(modules: Sequence[str]) -> None:
+    for name in modules:
+        try:
+            importlib.import_module(name)
+        except Exception:  # noqa: BLE001 - the caller's own import will raise it where it matters
+            return
+
+
+@contextlib.contextmanager
+def _preloading(modules: Sequence[str]) -> Iterator[None]:
+    """Import ``modules`` on a thread while the body runs (this process only waits on workers
+    then, so the GIL is free and the imports take no wall time where a core is idle, e.g. while
+    the fork server warms up); the thread is joined on the way out, so no import is left running
+    at exit (an interrupt waits for it, about half a second at most)."""
+    missing = [name for name in modules if name not in sys.modules]
+    thread = threading.Thread(target=_import_all, args=(missing,), name=PRELOAD_THREAD) if missing else None
+    if thread is not None:
+        thread.start()
+    try:
+        yield
+    finally:
+        if thread is not None:
+            thread.join()
+
+
 def map_unordered(
     fn: Callable[..., Any],
     tasks: Mapping[Hashable, tuple[Any, ...]],
@@ -195,6 +227,7 @@ def map_unordered(
     jobs: int | None = None,
     scheduler: str | None = None,
     max_restarts: int = 3,
+    preload: Sequence[str] = (),
 ) -> Iterator[tuple[Hashable, Any]]:
     """Run ``fn(*args)`` for every ``key -> args`` of ``tasks``; yield ``(key, result)`` as each
     finishes (any order), ``result`` a :class:`WorkerLost` when no worker survived the task.
@@ -212,11 +245,18 @@ def map_unordered(
         A Dask scheduler address (``tcp://host:8786``); overrides ``jobs``.
     max_restarts : int
         How often a local pool whose worker died is rebuilt before the pending tasks are given up.
+    preload : sequence of str
+        Modules the caller needs once the tasks are done (its report: matplotlib, pyarrow). When
+        the tasks run elsewhere (workers, Dask), this process imports them on a background thread
+        while it waits, instead of after the last task, when nothing else runs. Ignored when the
+        tasks run in this process. An import that fails is left for the caller's own import.
     """
     if scheduler:
-        yield from _dask(fn, tasks, scheduler)
+        with _preloading(preload):
+            yield from _dask(fn, tasks, scheduler)
     elif jobs is None or jobs <= 1:
         for key, args in tasks.items():
             yield key, fn(*args)
     else:
-        yield from _local_pool(fn, tasks, jobs, max_restarts)
+        with _preloading(preload):
+            yield from _local_pool(fn, tasks, jobs, max_restarts)
