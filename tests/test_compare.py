@@ -42,3 +42,19 @@ def test_a_dask_cluster_runs_the_same_comparison(tmp_path):
         assert remote[name]["metrics"] == local[name]["metrics"], name
     written = json.loads((tmp_path / "dask" / "comparison.json").read_text())
     assert list(written) == ["pid", "proposed"]
+
+
+def test_compare_quiet_prints_only_runs_that_did_not_complete_and_where_the_results_are(tmp_path, capsys):
+    from mms_twin.cli import main
+
+    path = tmp_path / "tiny.toml"
+    path.write_text('name = "tiny"\nduration = 0.2\n[plant]\nkind = "lumped"\n')
+    assert main(["compare", str(path), "--controllers", "pid,proposed", "--jobs", "1",
+                 "--out", str(tmp_path / "q"), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert out.strip().splitlines() == [out.strip()] and out.startswith("results in")
+    assert (tmp_path / "q" / "comparison.md").is_file()
+    assert main(["compare", str(path), "--controllers", "pid,proposed", "--jobs", "1",
+                 "--out", str(tmp_path / "loud")]) == 0
+    out = capsys.readouterr().out
+    assert "pid: completed" in out and (tmp_path / "loud" / "comparison.md").read_text() in out

@@ -345,3 +345,25 @@ def test_an_unreachable_scheduler_is_exit_2_in_one_line(tmp_path, capsys):
         code = main(["sweep", str(path), "--out", str(tmp_path / "out"), "--scheduler", "tcp://127.0.0.1:9"])
     err = capsys.readouterr().err
     assert code == 2 and "--scheduler tcp://127.0.0.1:9" in err and len(err.strip().splitlines()) == 1
+
+
+def test_sweep_quiet_prints_no_progress_but_names_failed_runs_and_the_result(tmp_path, capsys, monkeypatch):
+    text = SWEEP.replace("seeds = 2", "seeds = 1")
+    path = write_sweep(tmp_path, text)
+    real = sweep_module.run_scenario
+
+    def flaky(scenario, **kw):
+        if scenario.reference.amplitude == 0.2 and scenario.controller == "pid":
+            raise ValueError("synthetic failure")
+        return real(scenario, **kw)
+
+    monkeypatch.setattr(sweep_module, "run_scenario", flaky)
+    code = main(["sweep", str(path), "--out", str(tmp_path / "q"), "--jobs", "1", "--quiet"])
+    out, err = capsys.readouterr()
+    assert code == 4
+    assert "runs;" not in out and "/3 runs" not in err and "/4 runs" not in err  # no opening line, no bar
+    assert "synthetic failure" in err and "pid" in err  # the failed run is still named
+    assert "4 runs" in out and "3 ok" in out and "1 failed" in out  # and the result
+    code = main(["sweep", str(path), "--out", str(tmp_path / "loud"), "--jobs", "1"])
+    out, err = capsys.readouterr()
+    assert "runs;" in out and "4/4 runs" in err  # without --quiet: both

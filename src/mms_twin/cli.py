@@ -242,13 +242,15 @@ def _cmd_compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if not scenario.outputs.trace:
         return _fail(f"{args.scenario}: outputs.trace: compare needs trace = true (its plots read the traces)")
     out_dir = Path(args.out) if args.out else _default_compare_dir(scenario, args.seeds)
-    print(f"comparing {', '.join(names)} on {scenario.name}"
-          f"{f' over {args.seeds} seeds' if args.seeds > 1 else ''} ...")
+    if not args.quiet:
+        print(f"comparing {', '.join(names)} on {scenario.name}"
+              f"{f' over {args.seeds} seeds' if args.seeds > 1 else ''} ...")
     summaries = compare(
         scenario, names, out_dir=out_dir, seeds=args.seeds, jobs=args.jobs,
-        scheduler=args.scheduler, command=_command_line(argv), force=args.force,
+        scheduler=args.scheduler, command=_command_line(argv), force=args.force, quiet=args.quiet,
     )
-    print((out_dir / "comparison.md").read_text())
+    if not args.quiet:
+        print((out_dir / "comparison.md").read_text())
     print(f"results in {out_dir}/: comparison.json, comparison.md, *.png, one folder per controller")
     ends = {s["termination"] for s in summaries.values()}
     if "interrupted" in ends:
@@ -335,7 +337,7 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
         return _fail(f"--out: cannot create the output directory {out_dir} ({err.strerror})")
     try:
         outcome = run_sweep(sweep, out_dir=out_dir, jobs=args.jobs, scheduler=args.scheduler,
-                            resume=args.resume, command=_command_line(argv))
+                            resume=args.resume, command=_command_line(argv), quiet=args.quiet)
     except (OSError, RuntimeError) as err:
         if not args.scheduler:
             raise
@@ -450,6 +452,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_override_args(p)
     p.add_argument("--force", action="store_true",
                    help="replace an earlier comparison in the output folder (default: refuse, exit 2)")
+    p.add_argument("--quiet", action="store_true",
+                   help="no line per run and no table on stdout (comparison.md has it); runs that "
+                        "do not complete are still named")
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("model", help="the gear-train model: check, export, render, identify, frf")
@@ -498,6 +503,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, metavar="N", help="local worker processes (default: cores)")
     p.add_argument("--scheduler", metavar="ADDR", help="Dask scheduler address (tcp://host:8786), to run on a cluster")
     p.add_argument("--resume", action="store_true", help="continue the sweep in DIR: only the missing runs are done")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress bar (runs that diverge or fail are still named, and the result)")
     p.set_defaults(func=_cmd_sweep)
 
     _add_usability_parsers(parser, sub)

@@ -34,6 +34,9 @@ from mms_twin.run.runner import run_scenario
 from mms_twin.run.scenario import Scenario, parse_scenario
 
 
+REPORT_MODULES = ("pyarrow.parquet", "matplotlib.figure", "matplotlib.backends.backend_agg")
+"""What the comparison files need (trace tables, plots): imported while workers run the runs."""
+
 
 def _run_one(scenario_data: dict[str, Any], controller: str, seed: int, out_dir: str,
              command: str | None = None) -> dict[str, Any]:
@@ -163,6 +166,7 @@ def compare(
     command: str = "",
     log: Callable[[str], None] = print,
     force: bool = False,
+    quiet: bool = False,
 ) -> dict[str, dict[str, Any]]:
     """Run ``scenario`` once per controller and seed; write ``comparison.json`` (controller →
     metrics, averaged over seeds), ``comparison.md``, PNG plots (first seed) and, with several
@@ -180,6 +184,8 @@ def compare(
         answer within ``mms_twin.run.executor.SCHEDULER_TIMEOUT`` s.
     force : bool, optional
         Replace an earlier comparison in ``out_dir`` (default: refuse).
+    quiet : bool, optional
+        ``log`` only the runs that did not complete (default: a line per finished run).
 
     Raises
     ------
@@ -193,7 +199,8 @@ def compare(
     target = Path(out_dir)
     with claim_output_dir(target, force=force) as staging:
         summaries = _compare_into(scenario, controllers, staging=staging, target=target, seeds=seeds,
-                                  jobs=jobs, scheduler=scheduler, command=command, log=log)
+                                  jobs=jobs, scheduler=scheduler, command=command, log=log,
+                                  quiet=quiet)
     return summaries
 
 
@@ -208,6 +215,7 @@ def _compare_into(
     scheduler: str | None,
     command: str,
     log: Callable[[str], None],
+    quiet: bool,
 ) -> dict[str, dict[str, Any]]:
     out_dir = staging
     data = scenario.resolved()
@@ -233,13 +241,16 @@ def _compare_into(
                       f"max |e| {format_value(m.get('steady_max_abs_error'), 1e3)} mrad")
         else:
             figure = summary["message"] or "no steady data"
+        if quiet and summary["termination"] == "completed":
+            return
         log(f"  {label}: {summary['termination']}, {figure} ({len(summaries)}/{len(runs)})")
 
     tasks = {key: (data, *key, d, commands[key]) for key, d in runs.items()}
     jobs = jobs or min(len(runs), os.cpu_count() or 1)
     by = None
     try:
-        for key, summary in map_unordered(_run_one, tasks, jobs=jobs, scheduler=scheduler):
+        for key, summary in map_unordered(_run_one, tasks, jobs=jobs, scheduler=scheduler,
+                                          preload=REPORT_MODULES):
             if isinstance(summary, WorkerLost):
                 summary = {"controller": key[0], "seed": key[1], "termination": "errored",
                            "message": summary.message, "metrics": {}, "design": None}

@@ -50,6 +50,8 @@ __all__ = ["SweepOutcome", "read_rows", "run_sweep"]
 
 EXIT_OK, EXIT_DIVERGED, EXIT_ERROR, EXIT_SIGINT, EXIT_SIGTERM = 0, 3, 4, 130, 143
 DONE_STATUSES = ("ok", "diverged")
+REPORT_MODULES = ("mms_twin.io.sweep_report", "matplotlib.figure", "matplotlib.backends.backend_agg")
+"""What ``results.parquet`` and the report need: imported while workers run the sweep's runs."""
 _STATUS = {"completed": "ok", "diverged": "diverged", "interrupted": "interrupted"}
 
 
@@ -191,6 +193,7 @@ def run_sweep(
     log: Callable[[str], None] = print,
     progress_stream: TextIO | None = None,
     report: bool = True,
+    quiet: bool = False,
 ) -> SweepOutcome:
     """Run the runs of ``sweep`` not yet done in ``out_dir`` and write its results there.
 
@@ -208,6 +211,9 @@ def run_sweep(
         kept, only the others run.
     report : bool
         Write ``comparison.md`` and the plots (``results.parquet`` is always written).
+    quiet : bool
+        No progress bar and no opening line; a run that diverged or failed is still named on
+        ``progress_stream``, and an interrupt still logs where to resume.
 
     Returns
     -------
@@ -239,14 +245,18 @@ def run_sweep(
             for rid, spec in specs_by_id.items() if rid not in results}
     reused = len(results)
     jobs = min(jobs or os.cpu_count() or 1, max(len(todo), 1))
-    log(f"{sweep.name}: {len(sweep.points)} points x {len(sweep.controllers)} controllers x "
-        f"{len(sweep.seeds)} seeds = {len(sweep.runs)} runs; {reused} already done, "
-        f"{len(todo)} to run on {_executor_label(jobs, scheduler)}")
+    if not quiet:
+        log(f"{sweep.name}: {len(sweep.points)} points x {len(sweep.controllers)} controllers x "
+            f"{len(sweep.seeds)} seeds = {len(sweep.runs)} runs; {reused} already done, "
+            f"{len(todo)} to run on {_executor_label(jobs, scheduler)}")
 
-    progress = SweepProgress(len(todo), stream=progress_stream if progress_stream is not None else sys.stderr)
+    progress = SweepProgress(len(todo), stream=progress_stream if progress_stream is not None else sys.stderr,
+                             bar=not quiet)
     exit_code = EXIT_OK
     try:
-        with _sigterm_raises(), closing(map_unordered(_run_task, todo, jobs=jobs, scheduler=scheduler)) as done:
+        with _sigterm_raises(), closing(map_unordered(
+                _run_task, todo, jobs=jobs, scheduler=scheduler,
+                preload=REPORT_MODULES if report else REPORT_MODULES[:1])) as done:
             for rid, result in done:  # closing: an interrupt anywhere here ends the workers
                 if isinstance(result, WorkerLost):
                     result = _lost(rid, result)

@@ -26,12 +26,16 @@ def format_duration(seconds: float) -> str:
 
 
 class SweepProgress:
-    """``update(status)`` after each finished run; ``note(text)`` prints a line above the bar."""
+    """``update(status)`` after each finished run; ``note(text)`` prints a line above the bar.
+
+    With ``bar=False`` (``--quiet``) only the notes are written (a run that diverged or failed
+    still says so), no progress line."""
 
     def __init__(self, total: int, *, stream: TextIO | None = None, width: int = 20,
-                 clock=time.perf_counter) -> None:
+                 clock=time.perf_counter, bar: bool = True) -> None:
         self._stream = stream if stream is not None else sys.stderr
-        self._tty = bool(getattr(self._stream, "isatty", lambda: False)())
+        self._bar = bar
+        self._tty = bar and bool(getattr(self._stream, "isatty", lambda: False)())
         self._total, self._width, self._clock = total, width, clock
         self._start = clock()
         self.done = 0
@@ -52,6 +56,8 @@ class SweepProgress:
     def update(self, status: str) -> None:
         self.done += 1
         self.failed += status != "ok"
+        if not self._bar:
+            return
         if self._tty:
             self._stream.write("\r" + self.line() + "\x1b[K")
         elif self._total and self.done / self._total >= self._next_plain - 1e-12:
