@@ -17,7 +17,9 @@
   its resident memory after runs 1, 10, 50 and the last.
 - with ``--cli``: the same sweep as whole ``mms-twin sweep --jobs 1`` and ``--jobs 2`` commands,
   each a new process, end to end (imports, validation, the runs, ``results.parquet``, the report
-  and its plots, which run in one process whatever ``--jobs`` is).
+  and its plots, which run in one process whatever ``--jobs`` is), ``--cli-repeats`` alternating
+  pairs (default 3), each pair's ratio and the median. This is the comparison a user makes; the
+  in-process one above gives ``--jobs 1`` a process that has already paid its start-up.
 
 Run it on a quiet machine if you can; on a shared one, state the load average it prints.
 """
@@ -29,6 +31,7 @@ import json
 import os
 import resource
 import shlex
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -67,19 +70,24 @@ def _run_cpu(out: Path) -> list[float]:
     return [json.loads(p.read_text())["task_cpu_s"] for p in sorted((out / "runs").glob("*/row.json"))]
 
 
-def _cli_walls(tmp: Path, sweep_file: Path) -> dict[int, float]:
+def _cli_walls(tmp: Path, sweep_file: Path, *, repeats: int) -> dict[int, list[float]]:
+    """Wall times of whole ``mms-twin sweep --jobs 1`` and ``--jobs 2`` commands, ``repeats``
+    pairs, alternating (so a change in the machine's load hits both alike)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(Path(__file__).resolve().parents[2]), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))])}
-    walls = {}
-    for jobs in (1, 2):
-        start = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "mms_twin.cli", "sweep", str(sweep_file), "--out", str(tmp / f"cli{jobs}"),
-                        "--jobs", str(jobs)], env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        walls[jobs] = time.perf_counter() - start
+    walls: dict[int, list[float]] = {1: [], 2: []}
+    for k in range(repeats):
+        for jobs in (1, 2):
+            start = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "mms_twin.cli", "sweep", str(sweep_file), "--out",
+                            str(tmp / f"cli{jobs}-{k}"), "--jobs", str(jobs), "--quiet"],
+                           env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            walls[jobs].append(time.perf_counter() - start)
     return walls
 
 
-def bench(*, seconds: float = 10.0, memory_runs: int = 100, cli: bool = False, log=print) -> None:
+def bench(*, seconds: float = 10.0, memory_runs: int = 100, cli: bool = False, cli_repeats: int = 3,
+          log=print) -> None:
     with tempfile.TemporaryDirectory(prefix="mms-sweep-bench-") as tmp_name:
         tmp = Path(tmp_name)
         sweep = load_sweep(_sweep_file(tmp, seconds=seconds, points=8))
@@ -131,9 +139,14 @@ def bench(*, seconds: float = 10.0, memory_runs: int = 100, cli: bool = False, l
         log(f"  overhead per run beyond the simulation: {(t1 - loop1) / loop1:.1%} of the closed loop "
             f"(in the worker alone: {(task1 - loop1) / loop1:.1%})")
         if cli:
-            c = _cli_walls(tmp, sweep.path)
-            log(f"  whole commands: mms-twin sweep --jobs 1 {c[1]:.1f} s, --jobs 2 {c[2]:.1f} s: {c[1] / c[2]:.2f}x "
-                f"(each a new process; the report at the end runs in one; load average {os.getloadavg()[0]:.1f})")
+            c = _cli_walls(tmp, sweep.path, repeats=cli_repeats)
+            ratios = sorted(a / b for a, b in zip(c[1], c[2], strict=True))
+            log(f"  whole commands, {cli_repeats} alternating pairs (each a new process: imports, validation, runs, "
+                f"results.parquet, report; load average {os.getloadavg()[0]:.1f} after):")
+            log(f"    mms-twin sweep --jobs 1: {', '.join(f'{w:.1f}' for w in c[1])} s; "
+                f"--jobs 2: {', '.join(f'{w:.1f}' for w in c[2])} s")
+            log(f"    speed-up per pair: {', '.join(f'{r:.2f}' for r in ratios)}; median {statistics.median(ratios):.2f}x, "
+                f"medians {statistics.median(c[1]) / statistics.median(c[2]):.2f}x")
 
         if memory_runs < 1:
             return
@@ -153,9 +166,10 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=10.0, help="simulated seconds per run of the 8-point sweep")
     parser.add_argument("--memory-runs", type=int, default=100, help="runs for the memory figure (0: skip it)")
     parser.add_argument("--cli", action="store_true", help="also time whole mms-twin sweep commands, end to end")
+    parser.add_argument("--cli-repeats", type=int, default=3, help="alternating --jobs 1 / --jobs 2 pairs with --cli")
     args = parser.parse_args(argv)
     print("command: python -m mms_twin.run.sweep_bench " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:])))
-    bench(seconds=args.seconds, memory_runs=args.memory_runs, cli=args.cli)
+    bench(seconds=args.seconds, memory_runs=args.memory_runs, cli=args.cli, cli_repeats=args.cli_repeats)
     return 0
 
 
