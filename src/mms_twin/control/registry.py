@@ -249,14 +249,21 @@ def params_type(name: str) -> type | None:
     return resolve(name).params_type
 
 
-def _unknown_keys(kind: type, table: Mapping[str, Any], loc: tuple[str, ...] = ()) -> list[dict[str, Any]]:
-    """Keys of ``table`` that are no field of dataclass ``kind`` (recursing into sub-tables whose
-    field is itself a dataclass): a plugin's plain dataclass would let pydantic ignore them."""
+@functools.cache
+def _field_types(kind: type) -> dict[str, Any]:
+    """Field name -> resolved annotation of dataclass ``kind``, once per process
+    (``typing.get_type_hints`` costs ~0.2 ms a class, several ms per run of a sweep)."""
     try:
         hints = typing.get_type_hints(kind)
     except Exception:  # unresolvable annotations: fall back to the raw ones
         hints = {}
-    fields = {f.name: hints.get(f.name, f.type) for f in dataclasses.fields(kind)}
+    return {f.name: hints.get(f.name, f.type) for f in dataclasses.fields(kind)}
+
+
+def _unknown_keys(kind: type, table: Mapping[str, Any], loc: tuple[str, ...] = ()) -> list[dict[str, Any]]:
+    """Keys of ``table`` that are no field of dataclass ``kind`` (recursing into sub-tables whose
+    field is itself a dataclass): a plugin's plain dataclass would let pydantic ignore them."""
+    fields = _field_types(kind)
     errors: list[dict[str, Any]] = []
     for key, value in table.items():
         if key not in fields:
