@@ -39,7 +39,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["DeferredKernel", "njit", "numba_module"]
+__all__ = ["DeferredKernel", "njit", "numba_module", "register_sources"]
 
 _BLAS_PROBE = "scipy.linalg.cython_blas"
 """The module numba imports at its CPU-target set-up to learn whether BLAS is there."""
@@ -80,6 +80,13 @@ def numba_module() -> Any:
 _SOURCE_FILES: dict[int, frozenset[str]] = {}
 """Source files a compiled kernel's code comes from (its own and its callees'), by id of its
 dispatcher."""
+
+
+def register_sources(obj: Any, *files: str) -> None:
+    """Make every cached kernel that references ``obj`` by a global name (a numba intrinsic, a
+    compiled helper that is not a :class:`DeferredKernel`) depend on ``files`` as well, as the
+    callee files of step 3 of the module docstring."""
+    _SOURCE_FILES[id(obj)] = frozenset(os.path.abspath(f) for f in files)
 
 
 def _stamp_sources(dispatcher: Any, files: frozenset[str]) -> None:

@@ -237,6 +237,7 @@ class TwinPlant:
         torque_limit: float,
         penetration_limit: float | None = None,
         adaptive_substeps: bool = False,
+        compiled_period: bool = True,
     ) -> None:
         if not torque_limit > 0:
             raise ValueError(f"plant.torque_limit must be > 0, got {torque_limit}")
@@ -300,7 +301,43 @@ class TwinPlant:
         self._penetration = 0.0
         self._warnings0: list[int] = self._warning_count.tolist()
         self._reset_done = False
+        self._init_compiled_period(compiled_period)
         self._warm_up()
+
+    def _init_compiled_period(self, wanted: bool) -> None:
+        """The compiled period (plant/period.py) where it can be used: asked for, no adaptive
+        substeps, MuJoCo's C API found and its struct layout verified on this data
+        (plant/_capi.py). Otherwise the period stays in Python, and
+        :attr:`compiled_period_reason` says why."""
+        self._period_config: npt.NDArray[np.int64] | None = None
+        if not wanted:
+            self.compiled_period_reason = "not asked for (compiled_period=False)"
+            return
+        if self._rule is not None:
+            self.compiled_period_reason = "adaptive substeps step in Python"
+            return
+        from mms_twin.plant import _capi, period
+
+        api = _capi.capi()
+        reason = api if isinstance(api, str) else _capi.verify(api, self._model, self._data)
+        if reason is not None:
+            self.compiled_period_reason = reason
+            return
+        self.compiled_period_reason = ""
+        self._period_config = period.period_config(
+            api, model_address=self._model._address, data_address=self._data._address,
+            n_substeps=self.n_substeps,
+        )  # fmt: skip
+        self._run_period, self._period_mesh_torque = period.run_period, period.mesh_torque
+        self._period_result = np.zeros(2)
+        self._warnings0_array = np.array(self._warnings0, dtype=np.int64)
+        self._contact_rows = np.array(_CONTACT_ROWS, dtype=np.int32)
+
+    @property
+    def compiled_period(self) -> bool:
+        """Whether :meth:`step` runs as one compiled call (plant/period.py); if not,
+        :attr:`compiled_period_reason` says why."""
+        return self._period_config is not None
 
     def _init_long_steps(self, adaptive: bool, friction_motor: FrictionSpec,
                          friction_load: FrictionSpec) -> None:
@@ -331,6 +368,16 @@ class TwinPlant:
         self._encoders.warm_up()
         self.state()
         _command(np.zeros(N_MOTORS), self.torque_limit, self._applied, self._ctrl, self._actuators)
+        if self._period_config is not None:
+            # A non-finite command returns before stepping: the kernel is loaded, nothing moves.
+            self._run_period(
+                self._period_config, np.full(N_MOTORS, np.nan), self.torque_limit, self._applied,
+                self._ctrl, self._actuators, self._friction_on, self._friction_params, self._qpos,
+                self._qvel, self._qfrc, self._friction_dofs, self._drive, self._bristle,
+                self.physics_timestep, self._warning_count, self._warnings0_array,
+                self._period_result,
+            )  # fmt: skip
+            self._applied[:] = 0.0
         self._bristle[:] = 0.0
 
     # ------------------------------------------------------------------ read-only views
@@ -378,7 +425,7 @@ class TwinPlant:
         self.long_steps = 0
         self._applied[:] = 0.0
         self._penetration = 0.0
-        self._warnings0 = self._warning_count.tolist()
+        self._set_warnings0()
         self._bristle[:] = 0.0
         self._disturbance.reset(disturbance_rng)
         self._reset_done = True
@@ -413,7 +460,7 @@ class TwinPlant:
         self.long_steps = 0
         self._applied[:] = 0.0
         self._penetration = 0.0
-        self._warnings0 = self._warning_count.tolist()
+        self._set_warnings0()
         self._bristle[:] = 0.0
         disturbance_rng, sensor_rng = (np.random.default_rng(0) if rng is None else rng).spawn(2)
         self._disturbance.reset(disturbance_rng)
@@ -421,6 +468,12 @@ class TwinPlant:
             sensor_rng, time=0.0, motor_angles=self.motor_angles(), load_angle=self.load_angle()
         )
         self._reset_done = True
+
+    def _set_warnings0(self) -> None:
+        """The warning counts a new warning is counted against (divergence guard)."""
+        self._warnings0 = self._warning_count.tolist()
+        if self._period_config is not None:
+            self._warnings0_array[:] = self._warnings0
 
     def step(
         self, motor_torque: npt.NDArray[np.float64], *, extra_load_torque: float = 0.0
@@ -434,6 +487,8 @@ class TwinPlant:
             motor_torque = np.asarray(motor_torque, dtype=np.float64)
         if motor_torque.shape != tau.shape:
             raise ValueError(f"motor_torque must have shape {tau.shape}, got {motor_torque.shape}")
+        if self._period_config is not None:
+            return self._compiled_step(motor_torque, extra_load_torque)
         bad_motor = _command(motor_torque, self.torque_limit, tau, self._ctrl, self._actuators)
         if bad_motor >= 0:
             bad = MOTOR_NAMES[bad_motor]
@@ -467,6 +522,39 @@ class TwinPlant:
         self._period_index += 1
         self._penetration = deepest
         self._check(deepest)
+        qpos = self._qpos
+        return self._encoders.read(
+            time=self._period_index * self.control_period,
+            motor_angles=qpos[self._motor_qpos],  # fancy indexing: a copy
+            load_angle=float(qpos[self._load_qpos]),
+        )
+
+    def _compiled_step(self, motor_torque: npt.NDArray[np.float64], extra_load_torque: float) -> Measurement:
+        """:meth:`step` as one compiled call (plant/period.py): the same operations, the same
+        bits. The disturbance is evaluated before the command is checked (the Python path
+        checks first), which differs only in a period that raises for a non-finite command."""
+        load_dist, motor_dist = self._disturbance.torques(self._period_index * self.control_period)
+        drive = self._drive
+        drive[:N_MOTORS] = motor_dist
+        drive[N_MOTORS] = load_dist + float(extra_load_torque)
+        result = self._period_result
+        status = self._run_period(
+            self._period_config, motor_torque, self.torque_limit, self._applied, self._ctrl,
+            self._actuators, self._friction_on, self._friction_params, self._qpos, self._qvel,
+            self._qfrc, self._friction_dofs, drive, self._bristle, self.physics_timestep,
+            self._warning_count, self._warnings0_array, result,
+        )  # fmt: skip
+        if status == 1:  # period.BAD_COMMAND
+            bad = MOTOR_NAMES[int(result[1])]
+            t = self.time
+            raise PlantDivergedError(
+                f"non-finite torque command for {bad} at t = {t:.6g} s", time=t, where=f"{bad} command"
+            )
+        deepest = result[0]
+        self._period_index += 1
+        self._penetration = deepest
+        if status or deepest > self.penetration_limit:
+            self._check(deepest)  # raises with the message of the Python path
         qpos = self._qpos
         return self._encoders.read(
             time=self._period_index * self.control_period,
@@ -533,7 +621,12 @@ class TwinPlant:
         array.
         """
         out = np.zeros(N_MOTORS)
-        if self._data.nefc:
+        if self._period_config is not None:
+            self._period_mesh_torque(
+                self._period_config, self._contact_rows, self._geom_pinion, self._nv,
+                self._load_dof, out,
+            )  # fmt: skip
+        elif self._data.nefc:
             self._mesh_kernel(out)
         return out
 
