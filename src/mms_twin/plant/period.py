@@ -168,6 +168,37 @@ def run_period(
 
 
 @njit(cache=True)
+def read_state(
+    config: npt.NDArray[np.int64],
+    qpos: npt.NDArray[np.float64],
+    qvel: npt.NDArray[np.float64],
+    motor_qpos: npt.NDArray[np.intp],
+    motor_dof: npt.NDArray[np.intp],
+    load_qpos: int,
+    load_dof: int,
+    gear_ratio: float,
+    applied: npt.NDArray[np.float64],
+    contact_rows: npt.NDArray[np.int32],
+    geom_pinion: npt.NDArray[np.intp],
+    nv: int,
+    out: npt.NDArray[np.float64],
+) -> tuple[float, float]:
+    """:meth:`~mms_twin.plant.twin.TwinPlant.state`'s ground truth in one call: ``out`` (5, 4)
+    rows motor angles (rad), motor velocities (rad/s), z_i = φ_i/n − θ_m (rad, load side), the
+    applied torques (N·m) and the mesh torques (:func:`mesh_torque`, N·m, load side); returns
+    (load angle rad, load velocity rad/s). The operations of plant/twin.py's ``_read_state``."""
+    load_angle = qpos[load_qpos]
+    for i in range(motor_qpos.shape[0]):
+        angle = qpos[motor_qpos[i]]
+        out[0, i] = angle
+        out[1, i] = qvel[motor_dof[i]]
+        out[2, i] = angle / gear_ratio - load_angle
+        out[3, i] = applied[i]
+    mesh_torque(config, contact_rows, geom_pinion, nv, load_dof, out[4])
+    return load_angle, qvel[load_dof]
+
+
+@njit(cache=True)
 def mesh_torque(
     config: npt.NDArray[np.int64],
     contact_rows: npt.NDArray[np.int32],

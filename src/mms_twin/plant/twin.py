@@ -329,6 +329,7 @@ class TwinPlant:
             n_substeps=self.n_substeps,
         )  # fmt: skip
         self._run_period, self._period_mesh_torque = period.run_period, period.mesh_torque
+        self._period_read_state = period.read_state
         self._period_result = np.zeros(2)
         self._warnings0_array = np.array(self._warnings0, dtype=np.int64)
         self._contact_rows = np.array(_CONTACT_ROWS, dtype=np.int32)
@@ -594,6 +595,24 @@ class TwinPlant:
 
     def state(self) -> PlantState:
         """Ground truth now (see :class:`~mms_twin.plant.base.PlantState`); every array new."""
+        if self._period_config is not None:
+            out = np.empty((5, N_MOTORS))  # one allocation; the rows are the state's arrays
+            load_angle, load_velocity = self._period_read_state(
+                self._period_config, self._qpos, self._qvel, self._motor_qpos, self._motor_dof,
+                self._load_qpos, self._load_dof, self.gear_ratio, self._applied,
+                self._contact_rows, self._geom_pinion, self._nv, out,
+            )  # fmt: skip
+            return PlantState(
+                time=self._period_index * self.control_period,
+                load_angle=load_angle,
+                load_velocity=load_velocity,
+                motor_angles=out[0],
+                motor_velocities=out[1],
+                motor_torque=out[3],
+                backlash=out[2],
+                mesh_torque=out[4],
+                penetration=self._penetration,
+            )
         out = np.empty((4, N_MOTORS))  # one allocation; the rows are the state's arrays
         load_angle, load_velocity = _read_state(
             self._qpos, self._qvel, self._motor_qpos, self._motor_dof, self._load_qpos,
