@@ -177,11 +177,11 @@ _CACHE_CHILD = """
 import json, sys
 from mms_twin.run.runner import execute
 from mms_twin.run.scenario import load_scenario
-from mms_twin.plant import twin, sensors, friction
+from mms_twin.plant import twin, sensors, friction, period
 from mms_twin.control import bias_torque, chd, dsc, wesn
 execute(load_scenario(sys.argv[1]), quiet=True)
 stats = {}
-for module in (twin, sensors, friction, bias_torque, chd, dsc, wesn):
+for module in (twin, sensors, friction, period, bias_torque, chd, dsc, wesn):
     for name, k in vars(module).items():
         d = getattr(k, "_dispatcher", k)  # a kernel never called is still deferred
         if hasattr(d, "stats") and hasattr(d, "py_func"):
@@ -205,7 +205,8 @@ def test_a_second_run_loads_every_kernel_from_the_cache(tmp_path):
         assert proc.returncode == 0, proc.stderr
         runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
     cold, warm = runs
-    entry = ("twin._apply_friction", "sensors._encode", "dsc._dsc_tick")  # called from Python per tick
+    entry = ("twin._apply_friction", "sensors._encode", "dsc._dsc_tick",  # called from Python per tick
+             "period.run_period", "period.read_state")
     assert all(cold[k][1] > 0 for k in entry if k in cold) and all(k in cold for k in entry), cold
     assert all(warm[k][0] > 0 for k in entry), warm
     assert all(misses == 0 for _, misses in warm.values()), f"compiled again in a second process: {warm}"

@@ -310,11 +310,11 @@ def verify(api: CApi, model: mujoco.MjModel, data: mujoco.MjData) -> str | None:
         if d.ncon:
             contact = period.read_pointer(addr + lay.contact)
             dist, geom = d.contact.dist, d.contact.geom
-            if dist.ctypes.data != contact + lay.contact_dist or dist.strides[0] != lay.contact_size:
-                return (f"mjContact.dist at {contact + lay.contact_dist:#x} stride "
-                        f"{lay.contact_size} != {dist.ctypes.data:#x} stride {dist.strides[0]}")
-            if geom.ctypes.data != contact + lay.contact_geom or geom.strides[0] != lay.contact_size:
-                return f"mjContact.geom at offset {lay.contact_geom} disagrees with the bindings"
+            for name, view, offset in (("dist", dist, lay.contact_dist), ("geom", geom, lay.contact_geom)):
+                if view.ctypes.data != contact + offset or view.strides[0] != lay.contact_size:
+                    return (f"mjContact.{name} at offset {offset}, sizeof(mjContact) "
+                            f"{lay.contact_size}: {contact + offset:#x} stride {lay.contact_size} != "
+                            f"{view.ctypes.data:#x} stride {view.strides[0]}")
         if d.nefc:
             for name in ("efc_type", "efc_id", "efc_J", "efc_force", "efc_J_rownnz",
                          "efc_J_rowadr", "efc_J_colind"):
