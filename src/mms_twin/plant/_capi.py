@@ -49,7 +49,7 @@ from mms_twin._jit import register_sources
 
 __all__ = [
     "CApi", "MjLayout", "call_int_p", "call_void_pp", "capi", "load_f64", "load_i32",
-    "load_ptr", "mjdata_layout", "struct_layout", "verify",
+    "load_ptr", "mjdata_layout", "store_f64", "struct_layout", "verify",
 ]
 
 # ------------------------------------------------------------------ intrinsics
@@ -90,6 +90,18 @@ def load_ptr(typingctx: Any, address: Any) -> Any:
 
 
 @intrinsic
+def store_f64(typingctx: Any, address: Any, value: Any) -> Any:
+    """``*(double*)address = value`` (address: an integer)."""
+    from llvmlite import ir
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        builder.store(args[1], builder.inttoptr(args[0], ir.DoubleType().as_pointer()))
+        return context.get_dummy_value()
+
+    return types.void(types.intp, types.float64), codegen
+
+
+@intrinsic
 def call_void_pp(typingctx: Any, function: Any, first: Any, second: Any) -> Any:
     """``((void (*)(void*, void*))function)(first, second)``, all three integers
     (``mj_step(m, d)``)."""
@@ -120,7 +132,7 @@ def call_int_p(typingctx: Any, function: Any, first: Any) -> Any:
 
 
 # A kernel that uses these is compiled again when this file changes (mms_twin._jit's stamp).
-for _obj in (load_i32, load_f64, load_ptr, call_void_pp, call_int_p):
+for _obj in (load_i32, load_f64, load_ptr, store_f64, call_void_pp, call_int_p):
     register_sources(_obj, __file__)
 
 # ------------------------------------------------------------------ struct layout
@@ -196,9 +208,10 @@ def struct_layout(name: str) -> dict[str, int]:
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class MjLayout:
-    """Byte offsets in ``mjData`` (``ncon``, ``nefc``: int; the rest pointers) and in
-    ``mjContact`` (``contact_dist``: mjtNum, ``contact_geom``: int[2]), and ``contact_size`` =
-    sizeof(mjContact)."""
+    """Byte offsets in ``mjData`` (``ncon``, ``nefc``: int; ``warning_number``: the int
+    ``warning[0].number``, the next counters ``warning_size`` = sizeof(mjWarningStat) apart; the
+    rest pointers) and in ``mjContact`` (``contact_dist``: mjtNum, ``contact_geom``: int[2]),
+    and ``contact_size`` = sizeof(mjContact)."""
 
     ncon: int
     nefc: int
@@ -214,6 +227,8 @@ class MjLayout:
     efc_J_colind: int
     efc_J: int
     efc_force: int
+    warning_number: int
+    warning_size: int
     contact_size: int
     contact_dist: int
     contact_geom: int
@@ -222,9 +237,13 @@ class MjLayout:
 def mjdata_layout() -> MjLayout:
     """The :class:`MjLayout` of this MuJoCo from its introspection (:func:`struct_layout`)."""
     data, contact = struct_layout("mjData"), struct_layout("mjContact")
-    names = [f.name for f in dataclasses.fields(MjLayout) if not f.name.startswith("contact_")]
+    warning = struct_layout("mjWarningStat")
+    names = [f.name for f in dataclasses.fields(MjLayout)
+             if not f.name.startswith(("contact_", "warning_"))]
     return MjLayout(
         **{n: data[n] for n in names},
+        warning_number=data["warning"] + warning["number"],
+        warning_size=warning["__size__"],
         contact_size=contact["__size__"],
         contact_dist=contact["dist"],
         contact_geom=contact["geom"],
@@ -303,6 +322,11 @@ def verify(api: CApi, model: mujoco.MjModel, data: mujoco.MjData) -> str | None:
             want = view.ctypes.data
             if got != want:
                 return f"mjData.{name} at offset {getattr(lay, name)}: {got:#x} != {want:#x}"
+        counters = d.warning.number
+        if (counters.ctypes.data != addr + lay.warning_number
+                or counters.strides[0] != lay.warning_size):
+            return (f"mjData.warning[].number at offset {lay.warning_number}, sizeof(mjWarningStat) "
+                    f"{lay.warning_size}: disagrees with the bindings' view")
         for name in ("ncon", "nefc"):
             got = period.read_int(addr + getattr(lay, name))
             if got != getattr(d, name):

@@ -159,6 +159,38 @@ class Encoders:
             load_velocity=0.0,
         )
 
+    @property
+    def scales(self) -> npt.NDArray[np.float64]:
+        """(1/q_m, 1/q_l, q_m, q_l, q_m/T, q_l/T), the numbers ``_encode`` reads with."""
+        return self._scales
+
+    @property
+    def counts(self) -> npt.NDArray[np.float64]:
+        """The last counts, motors then load, shape (5,) (the live array, updated by reads)."""
+        return self._previous
+
+    def keep_counts_in(self, buffer: npt.NDArray[np.float64]) -> None:
+        """Keep the last counts in ``buffer`` (shape (5,), float64) from now on: a slice of the
+        twin's compiled-period work array (plant/period.py), which reads the encoders itself."""
+        buffer[:] = self._previous
+        self._previous = buffer
+
+    def draw_noise(self, out: npt.NDArray[np.float64]) -> None:
+        """The noise :meth:`read` adds, drawn as it draws it: ``out[:4]`` = σ_m·N(0, 1)⁴ if
+        σ_m > 0, then ``out[4]`` = σ_l·N(0, 1) if σ_l > 0 (rad; entries of a zero σ untouched)."""
+        rng = self._rng
+        if rng is None:
+            raise RuntimeError("Encoders.reset(rng, ...) must be called before read()")
+        if self._m_std > 0.0:
+            out[:N_MOTORS] = self._m_std * rng.standard_normal(N_MOTORS)
+        if self._l_std > 0.0:
+            out[N_MOTORS] = self._l_std * float(rng.standard_normal())
+
+    @property
+    def noisy(self) -> tuple[bool, bool]:
+        """Whether the motor and the load readings get noise."""
+        return self._m_std > 0.0, self._l_std > 0.0
+
     def warm_up(self) -> None:
         """Load the compiled reading kernel now (numba's cache), not in the first timed read."""
         _encode(np.zeros(N_MOTORS), 0.0, self._scales, np.zeros(N_MOTORS + 1), np.empty((2, N_MOTORS)))

@@ -324,15 +324,39 @@ class TwinPlant:
             self.compiled_period_reason = reason
             return
         self.compiled_period_reason = ""
-        self._period_config = period.period_config(
-            api, model_address=self._model._address, data_address=self._data._address,
+        m, P = self._model, period
+        config = P.period_config(
+            api, model_address=m._address, data_address=self._data._address,
             n_substeps=self.n_substeps,
         )  # fmt: skip
-        self._run_period, self._period_mesh_torque = period.run_period, period.mesh_torque
-        self._period_read_state = period.read_state
-        self._period_result = np.zeros(2)
-        self._warnings0_array = np.array(self._warnings0, dtype=np.int64)
-        self._contact_rows = np.array(_CONTACT_ROWS, dtype=np.int32)
+        n_warnings = len(self._warnings0)
+        if n_warnings > P.MAX_WARNINGS:
+            self.compiled_period_reason = f"{n_warnings} MuJoCo warning counters, room for {P.MAX_WARNINGS}"
+            return
+        motor_noise, load_noise = self._encoders.noisy
+        config[P.NWARNING], config[P.NQ], config[P.NV] = n_warnings, m.nq, m.nv
+        config[P.FRICTION_ON] = self._friction_on
+        config[P.MOTOR_NOISE], config[P.LOAD_NOISE] = motor_noise, load_noise
+        config[P.LOAD_QPOS], config[P.LOAD_DOF] = self._load_qpos, self._load_dof
+        config[P.ACTUATORS:P.ACTUATORS + N_MOTORS] = self._actuators
+        config[P.MOTOR_QPOS:P.MOTOR_QPOS + N_MOTORS] = self._motor_qpos
+        config[P.MOTOR_DOF:P.MOTOR_DOF + N_MOTORS] = self._motor_dof
+        config[P.FRICTION_DOFS:P.FRICTION_DOFS + N_MOTORS + 1] = self._friction_dofs
+        config[P.CONTACT_ROWS:P.CONTACT_ROWS + 3] = _CONTACT_ROWS
+        work = np.zeros(P.WORK_LENGTH)
+        work[P.LIMIT], work[P.DT], work[P.GEAR_RATIO] = self.torque_limit, self.physics_timestep, self.gear_ratio
+        work[P.PENETRATION_LIMIT] = self.penetration_limit
+        work[P.SCALES:P.SCALES + 6] = self._encoders.scales
+        work[P.PARAMS:] = self._friction_params.ravel()
+        # The held forces, LuGre states and applied torques live in the work array (views).
+        self._drive = work[P.DRIVE:P.DRIVE + N_MOTORS + 1]
+        self._bristle = work[P.BRISTLE:P.BRISTLE + N_MOTORS + 1]
+        self._applied = work[P.APPLIED:P.APPLIED + N_MOTORS]
+        self._encoders.keep_counts_in(work[P.COUNTS:P.COUNTS + N_MOTORS + 1])
+        self._noise = work[P.NOISE:P.NOISE + N_MOTORS + 1]
+        self._encoders_noisy = motor_noise or load_noise
+        self._period_config, self._period_work, self._period = config, work, P
+        self._set_warnings0()
 
     @property
     def compiled_period(self) -> bool:
@@ -371,13 +395,8 @@ class TwinPlant:
         _command(np.zeros(N_MOTORS), self.torque_limit, self._applied, self._ctrl, self._actuators)
         if self._period_config is not None:
             # A non-finite command returns before stepping: the kernel is loaded, nothing moves.
-            self._run_period(
-                self._period_config, np.full(N_MOTORS, np.nan), self.torque_limit, self._applied,
-                self._ctrl, self._actuators, self._friction_on, self._friction_params, self._qpos,
-                self._qvel, self._qfrc, self._friction_dofs, self._drive, self._bristle,
-                self.physics_timestep, self._warning_count, self._warnings0_array,
-                self._period_result,
-            )  # fmt: skip
+            self._period.run_period(self._period_config, self._period_work,
+                                    np.full(N_MOTORS, np.nan), np.empty((2, N_MOTORS)))
             self._applied[:] = 0.0
         self._bristle[:] = 0.0
 
@@ -474,7 +493,8 @@ class TwinPlant:
         """The warning counts a new warning is counted against (divergence guard)."""
         self._warnings0 = self._warning_count.tolist()
         if self._period_config is not None:
-            self._warnings0_array[:] = self._warnings0
+            at = self._period.WARNINGS0
+            self._period_config[at:at + len(self._warnings0)] = self._warnings0
 
     def step(
         self, motor_torque: npt.NDArray[np.float64], *, extra_load_torque: float = 0.0
@@ -532,35 +552,35 @@ class TwinPlant:
 
     def _compiled_step(self, motor_torque: npt.NDArray[np.float64], extra_load_torque: float) -> Measurement:
         """:meth:`step` as one compiled call (plant/period.py): the same operations, the same
-        bits. The disturbance is evaluated before the command is checked (the Python path
-        checks first), which differs only in a period that raises for a non-finite command."""
+        bits. The disturbance and the encoder noise are drawn before the command is checked
+        (the Python path checks first), which differs only in a period that raises."""
         load_dist, motor_dist = self._disturbance.torques(self._period_index * self.control_period)
         drive = self._drive
         drive[:N_MOTORS] = motor_dist
         drive[N_MOTORS] = load_dist + float(extra_load_torque)
-        result = self._period_result
-        status = self._run_period(
-            self._period_config, motor_torque, self.torque_limit, self._applied, self._ctrl,
-            self._actuators, self._friction_on, self._friction_params, self._qpos, self._qvel,
-            self._qfrc, self._friction_dofs, drive, self._bristle, self.physics_timestep,
-            self._warning_count, self._warnings0_array, result,
-        )  # fmt: skip
-        if status == 1:  # period.BAD_COMMAND
-            bad = MOTOR_NAMES[int(result[1])]
+        if self._encoders_noisy:
+            self._encoders.draw_noise(self._noise)
+        period, work = self._period, self._period_work
+        reading = np.empty((2, N_MOTORS))  # the measurement's two arrays, one allocation
+        status, deepest, load_reading, load_velocity = period.run_period(
+            self._period_config, work, motor_torque, reading
+        )
+        if status == period.BAD_COMMAND:
+            bad = MOTOR_NAMES[int(work[period.BAD])]
             t = self.time
             raise PlantDivergedError(
                 f"non-finite torque command for {bad} at t = {t:.6g} s", time=t, where=f"{bad} command"
             )
-        deepest = result[0]
         self._period_index += 1
         self._penetration = deepest
-        if status or deepest > self.penetration_limit:
+        if status:
             self._check(deepest)  # raises with the message of the Python path
-        qpos = self._qpos
-        return self._encoders.read(
+        return Measurement(
             time=self._period_index * self.control_period,
-            motor_angles=qpos[self._motor_qpos],  # fancy indexing: a copy
-            load_angle=float(qpos[self._load_qpos]),
+            motor_angles=reading[0],
+            motor_velocities=reading[1],
+            load_angle=load_reading,
+            load_velocity=load_velocity,
         )
 
     def _adaptive_substeps(self) -> float:
@@ -597,11 +617,9 @@ class TwinPlant:
         """Ground truth now (see :class:`~mms_twin.plant.base.PlantState`); every array new."""
         if self._period_config is not None:
             out = np.empty((5, N_MOTORS))  # one allocation; the rows are the state's arrays
-            load_angle, load_velocity = self._period_read_state(
-                self._period_config, self._qpos, self._qvel, self._motor_qpos, self._motor_dof,
-                self._load_qpos, self._load_dof, self.gear_ratio, self._applied,
-                self._contact_rows, self._geom_pinion, self._nv, out,
-            )  # fmt: skip
+            load_angle, load_velocity = self._period.read_state(
+                self._period_config, self._period_work, self._geom_pinion, out
+            )
             return PlantState(
                 time=self._period_index * self.control_period,
                 load_angle=load_angle,
@@ -641,10 +659,7 @@ class TwinPlant:
         """
         out = np.zeros(N_MOTORS)
         if self._period_config is not None:
-            self._period_mesh_torque(
-                self._period_config, self._contact_rows, self._geom_pinion, self._nv,
-                self._load_dof, out,
-            )  # fmt: skip
+            self._period.mesh_torque(self._period_config, self._geom_pinion, out)
         elif self._data.nefc:
             self._mesh_kernel(out)
         return out
