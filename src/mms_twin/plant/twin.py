@@ -22,10 +22,14 @@ contact forces: the load column of each contact row of the constraint Jacobian t
 force, summed per pinion (MuJoCo: qfrc_constraint = J_efcᵀ·f_efc, so the four sum to the load's
 constraint torque exactly; any cone, any condim).
 
-Cost (ours: the twin's Python must stay small against ``mj_step``): MuJoCo arrays are held as
-views made once (``qpos``, ``qvel``, ``qfrc_applied``, ``ctrl``, warning counters); per substep
-there is one compiled friction call, ``mj_step`` and a look at the contact depths; the mesh
-torques are computed only when :meth:`TwinPlant.state` asks.
+Cost (ours: the twin's Python must stay small against ``mj_step``): a control period is one
+compiled call (:mod:`mms_twin.plant.period`: command, every substep's friction, ``mj_step``
+through MuJoCo's C API and contact depths, the divergence check, the encoder reading) where
+MuJoCo's C API and struct layout are verified usable from compiled code
+(:mod:`mms_twin.plant._capi`), and :meth:`TwinPlant.state` a second one; otherwise (and with
+``adaptive_substeps``) the same operations run from Python on views made once, per substep one
+compiled friction call, ``mj_step`` and a look at the contact depths. Both paths give the same
+bits. The mesh torques are computed only when :meth:`TwinPlant.state` asks.
 
 After every period the state is checked (non-finite qpos/qvel, any new MuJoCo warning, tooth
 penetration beyond ``penetration_limit``); a failure raises
@@ -223,6 +227,11 @@ class TwinPlant:
         Deepest tooth penetration, m, before the run counts as diverged; default 0.1·module
         (ours: a stable mesh stays well below it at the torque limit, as tests/test_twin.py
         checks under a reversing drive; teeth passing through each other go far deeper).
+    adaptive_substeps : bool, optional
+        Long steps where no tooth can strike (:mod:`mms_twin.plant.substep`; Python period).
+    compiled_period : bool, optional
+        Run each period as one compiled call when this MuJoCo allows it (default); False keeps
+        the Python period (same bits, slower). :attr:`compiled_period` says which is used.
     """
 
     def __init__(
