@@ -130,6 +130,15 @@ def test_no_library_and_adaptive_substeps_keep_the_python_path(monkeypatch) -> N
     p.step(np.ones(4))
 
 
+def test_a_twin_is_not_copied_with_the_addresses_of_another_mjdata() -> None:
+    import copy
+
+    p = make()
+    for copier in (copy.copy, copy.deepcopy):
+        with pytest.raises(TypeError, match="cannot be copied"):
+            copier(p)
+
+
 def test_struct_layout_follows_the_c_rules() -> None:
     """mjContact's size and mjData's pointer fields at the offsets the bindings use."""
     m = mujoco.MjModel.from_xml_string(_capi._VERIFY_XML)

@@ -367,6 +367,13 @@ class TwinPlant:
         self._period_config, self._period_work, self._period = config, work, P
         self._set_warnings0()
 
+    def __copy__(self) -> TwinPlant:
+        raise TypeError("a TwinPlant cannot be copied (its views and the compiled period's "
+                        "addresses belong to its own MjData): build another one")
+
+    def __deepcopy__(self, memo: dict[int, object]) -> TwinPlant:
+        return self.__copy__()
+
     @property
     def compiled_period(self) -> bool:
         """Whether :meth:`step` runs as one compiled call (plant/period.py); if not,
