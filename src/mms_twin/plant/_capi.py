@@ -12,10 +12,13 @@ numba function, with no Python between the substeps. This module is everything t
   from ``mujoco.introspect`` (the struct declarations with their field types, generated from
   the headers of this MuJoCo), with the x86-64/AArch64 LP64 sizes and alignments;
 - :func:`verify` checks the layout against the Python views of a live ``MjData`` (pointer
-  fields against ``.ctypes.data`` of the bindings' arrays, ``ncon``/``nefc``, a contact's
-  ``dist`` and stride) and checks that ``mj_step`` called through the address gives the same
-  bits as ``mujoco.mj_step`` on a small model with contacts; any disagreement is a reason
-  string, and the twin then keeps its Python path;
+  fields read with ctypes at the computed offsets against ``.ctypes.data`` of the bindings'
+  arrays, ``ncon``/``nefc``, a contact's ``dist``/``geom`` and stride, the warning counters)
+  and checks that ``mj_step`` called through the address gives the same bits as
+  ``mujoco.mj_step`` on a small model with contacts; any disagreement is a reason string, and
+  the twin then keeps its Python path (ctypes here, so start-up compiles and loads no kernel
+  for the check; the kernels' own reads are checked against the Python path by
+  tests/test_capi.py);
 - the numba intrinsics :func:`call_void_pp`, :func:`call_int_p`, :func:`load_i32`,
   :func:`load_f64` and :func:`load_ptr`: integer address → pointer (LLVM ``inttoptr``), a load
   or a call through a function pointer.
@@ -306,8 +309,6 @@ def verify(api: CApi, model: mujoco.MjModel, data: mujoco.MjData) -> str | None:
     same ``ncon``, and ``contact.dist``/``contact.geom``/``efc_*`` at the computed offsets
     (address and stride) of both; ``mj_isSparse`` through its address equals the bindings'.
     """
-    from mms_twin.plant import period
-
     lay = api.layout
     if data.qpos.dtype != np.float64:
         return f"mjtNum is {data.qpos.dtype}, not float64"
@@ -318,7 +319,7 @@ def verify(api: CApi, model: mujoco.MjModel, data: mujoco.MjData) -> str | None:
             view = getattr(d, name)
             if view.size == 0:  # an empty view is numpy's own allocation, not MuJoCo's
                 continue
-            got = period.read_pointer(addr + getattr(lay, name))
+            got = _read_pointer(addr + getattr(lay, name))
             want = view.ctypes.data
             if got != want:
                 return f"mjData.{name} at offset {getattr(lay, name)}: {got:#x} != {want:#x}"
@@ -328,11 +329,11 @@ def verify(api: CApi, model: mujoco.MjModel, data: mujoco.MjData) -> str | None:
             return (f"mjData.warning[].number at offset {lay.warning_number}, sizeof(mjWarningStat) "
                     f"{lay.warning_size}: disagrees with the bindings' view")
         for name in ("ncon", "nefc"):
-            got = period.read_int(addr + getattr(lay, name))
+            got = _read_int(addr + getattr(lay, name))
             if got != getattr(d, name):
                 return f"mjData.{name} at offset {getattr(lay, name)}: {got} != {getattr(d, name)}"
         if d.ncon:
-            contact = period.read_pointer(addr + lay.contact)
+            contact = _read_pointer(addr + lay.contact)
             dist, geom = d.contact.dist, d.contact.geom
             for name, view, offset in (("dist", dist, lay.contact_dist), ("geom", geom, lay.contact_geom)):
                 if view.ctypes.data != contact + offset or view.strides[0] != lay.contact_size:
@@ -342,7 +343,7 @@ def verify(api: CApi, model: mujoco.MjModel, data: mujoco.MjData) -> str | None:
         if d.nefc:
             for name in ("efc_type", "efc_id", "efc_J", "efc_force", "efc_J_rownnz",
                          "efc_J_rowadr", "efc_J_colind"):
-                got = period.read_pointer(addr + getattr(lay, name))
+                got = _read_pointer(addr + getattr(lay, name))
                 want = getattr(d, name).ctypes.data
                 if got != want:
                     return f"mjData.{name} at offset {getattr(lay, name)}: {got:#x} != {want:#x}"
@@ -354,7 +355,9 @@ def verify(api: CApi, model: mujoco.MjModel, data: mujoco.MjData) -> str | None:
     small = _verify_model()
     by_bindings, by_address = mujoco.MjData(small), mujoco.MjData(small)
     mujoco.mj_step(small, by_bindings, 3)
-    period.step_through(api.mj_step, small._address, by_address._address, 3)
+    step = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)(api.mj_step)
+    for _ in range(3):
+        step(small._address, by_address._address)
     for name in ("qpos", "qvel"):
         if not np.array_equal(getattr(by_bindings, name), getattr(by_address, name)):
             return f"mj_step through its address gives another {name} than mujoco.mj_step"
@@ -365,9 +368,18 @@ def verify(api: CApi, model: mujoco.MjModel, data: mujoco.MjData) -> str | None:
     reason = fields(by_address)
     if reason:
         return reason
-    if period.is_sparse(api.mj_isSparse, model._address) != int(mujoco.mj_isSparse(model)):
+    is_sparse = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p)(api.mj_isSparse)
+    if is_sparse(model._address) != int(mujoco.mj_isSparse(model)):
         return "mj_isSparse through its address disagrees with mujoco.mj_isSparse"
     return None
+
+
+def _read_pointer(address: int) -> int:
+    return ctypes.c_void_p.from_address(address).value or 0
+
+
+def _read_int(address: int) -> int:
+    return ctypes.c_int.from_address(address).value
 
 
 _CACHED: list[CApi | str] = []

@@ -86,32 +86,6 @@ def period_config(api: CApi, *, model_address: int, data_address: int, n_substep
     return config
 
 
-# ------------------------------------------------------------------ helpers for _capi.verify
-@njit(cache=True)
-def read_pointer(address: int) -> int:
-    """The pointer stored at ``address``, as an integer."""
-    return load_ptr(address)
-
-
-@njit(cache=True)
-def read_int(address: int) -> int:
-    """The int stored at ``address``."""
-    return load_i32(address)
-
-
-@njit(cache=True, nogil=True)
-def step_through(function: int, model_address: int, data_address: int, n: int) -> None:
-    """``mj_step`` ``n`` times through the function address (``function`` = mj_step)."""
-    for _ in range(n):
-        call_void_pp(function, model_address, data_address)
-
-
-@njit(cache=True)
-def is_sparse(function: int, model_address: int) -> int:
-    """``mj_isSparse(m)`` through the function address."""
-    return call_int_p(function, model_address)
-
-
 # ------------------------------------------------------------------ the period
 @njit(cache=True, nogil=True)
 def run_period(
