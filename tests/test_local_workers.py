@@ -33,14 +33,14 @@ def _state() -> dict:
     """What a worker process looks like before it runs anything of its own."""
     import mms_twin
     from mms_twin._jit import DeferredKernel
-    from mms_twin.plant import twin
+    from mms_twin.plant import period
 
     return {
         "pid": os.getpid(),
         "ppid": os.getppid(),
         "threads": _threads(),
         "heavy": sorted(m for m in _HEAVY if m in sys.modules),
-        "kernel_loaded": not isinstance(vars(twin)["_apply_friction"], DeferredKernel),
+        "kernel_loaded": not isinstance(vars(period)["run_period"], DeferredKernel),
         "package": mms_twin.__file__,
     }
 

@@ -205,8 +205,9 @@ def test_a_second_run_loads_every_kernel_from_the_cache(tmp_path):
         assert proc.returncode == 0, proc.stderr
         runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
     cold, warm = runs
-    entry = ("twin._apply_friction", "sensors._encode", "dsc._dsc_tick",  # called from Python per tick
-             "period.run_period", "period.read_state")
+    # Called from Python per tick (the twin's compiled period: tests/test_capi.py checks that
+    # it is the path taken on this MuJoCo).
+    entry = ("period.run_period", "period.read_state", "dsc._dsc_tick")
     assert all(cold[k][1] > 0 for k in entry if k in cold) and all(k in cold for k in entry), cold
     assert all(warm[k][0] > 0 for k in entry), warm
     assert all(misses == 0 for _, misses in warm.values()), f"compiled again in a second process: {warm}"

@@ -394,9 +394,17 @@ class TwinPlant:
         self._stepper = LongStepper(self._model, self._data, contact) if usable else None
 
     def _warm_up(self) -> None:
-        """Call the compiled kernels once on the live arrays (exact runtime types), so loading
-        them from numba's cache is paid here, at build time, not inside the first
-        control period of a timed run. Leaves the state dirty; :meth:`reset` cleans it."""
+        """Call the compiled kernels of the path taken once on the live arrays (exact runtime
+        types), so loading them from numba's cache is paid here, at build time, not inside the
+        first control period of a timed run; the other path's kernels are neither compiled nor
+        loaded. Leaves the state dirty; :meth:`reset` cleans it."""
+        if self._period_config is not None:
+            # A non-finite command returns before stepping: the kernel is loaded, nothing moves.
+            self._period.run_period(self._period_config, self._period_work,
+                                    np.full(N_MOTORS, np.nan), np.empty((2, N_MOTORS)))
+            self.state()
+            self._applied[:] = 0.0
+            return
         _apply_friction(
             self._friction_params, self._qvel, self._qfrc, self._friction_dofs, self._drive,
             self._bristle, self.physics_timestep,
@@ -409,11 +417,6 @@ class TwinPlant:
         self._encoders.warm_up()
         self.state()
         _command(np.zeros(N_MOTORS), self.torque_limit, self._applied, self._ctrl, self._actuators)
-        if self._period_config is not None:
-            # A non-finite command returns before stepping: the kernel is loaded, nothing moves.
-            self._period.run_period(self._period_config, self._period_work,
-                                    np.full(N_MOTORS, np.nan), np.empty((2, N_MOTORS)))
-            self._applied[:] = 0.0
         self._bristle[:] = 0.0
 
     # ------------------------------------------------------------------ read-only views
