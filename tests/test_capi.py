@@ -193,3 +193,57 @@ def test_the_cached_period_kernel_works_in_another_process(tmp_path) -> None:
     aslr = Path("/proc/sys/kernel/randomize_va_space")
     if aslr.exists() and aslr.read_text().strip() != "0":  # the library moved between processes
         assert cold["mj_step"] != warm["mj_step"]
+
+
+def _divergences(compiled: bool) -> list[tuple[str, float, str]]:
+    from mms_twin.plant.base import PlantDivergedError
+
+    errors = []
+    deep = make(compiled_period=compiled, penetration_limit=1e-7)
+    assert deep.compiled_period is compiled
+    deep.reset(np.random.default_rng(0))
+    with pytest.raises(PlantDivergedError) as err:
+        for _ in range(200):
+            deep.step(np.array([5.0, 0.0, 0.0, 0.0]))
+    errors.append((str(err.value), err.value.time, err.value.where))
+    bad = make(compiled_period=compiled)
+    bad.reset(np.random.default_rng(0))
+    bad.step(np.zeros(4))
+    with pytest.raises(PlantDivergedError) as err:
+        bad.step(np.array([0.0, np.inf, np.nan, 0.0]))  # inf clips to the limit: motor3 is bad
+    errors.append((str(err.value), err.value.time, err.value.where))
+    warned = make(compiled_period=compiled)
+    warned.reset(np.random.default_rng(0))
+    warned.data.qvel[0] = np.inf
+    with pytest.raises(PlantDivergedError) as err:
+        warned.step(np.zeros(4))
+    errors.append((str(err.value), err.value.time, err.value.where))
+    return errors
+
+
+def test_divergence_is_reported_alike_on_both_paths(monkeypatch, tmp_path) -> None:
+    """Penetration, a non-finite command and a MuJoCo warning raise the same messages, times and
+    places from the compiled period as from the Python one."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT to the working directory
+    compiled, python = _divergences(True), _divergences(False)
+    assert compiled == python
+    assert "tooth penetration" in compiled[0][0] and compiled[0][2] == "motor1 mesh"
+    assert compiled[1][2] == "motor3 command"
+    assert "mjWARN_BADQVEL" in compiled[2][0]
+
+
+def test_set_state_then_steps_give_the_same_bits_on_both_paths() -> None:
+    plants = [make(), make(compiled_period=False)]
+    for p in plants:
+        load = 0.01
+        p.set_state(load_angle=load, motor_angles=np.full(4, p.gear_ratio * load), load_velocity=0.5,
+                    motor_velocities=np.full(4, 0.5 * p.gear_ratio), rng=np.random.default_rng(4))
+    out: list[list[np.ndarray]] = [[], []]
+    for k in range(200):
+        for p, o in zip(plants, out, strict=True):
+            m = p.step(drive(k))
+            s = p.state()
+            o.append(np.concatenate([m.motor_angles, m.motor_velocities, [m.load_angle, m.load_velocity],
+                                     s.motor_angles, s.motor_velocities, s.mesh_torque, [s.penetration]]))
+    assert np.array_equal(np.array(out[0]), np.array(out[1]))
+    assert np.array(out[0])[:, -1].max() > 0  # the teeth met
