@@ -269,9 +269,10 @@ def _library() -> ctypes.CDLL:
     """The MuJoCo library the bindings loaded (``RTLD_NOLOAD``: OSError if not loaded)."""
     folder = os.path.dirname(mujoco.__file__)
     paths = sorted(glob.glob(os.path.join(folder, f"libmujoco.so.{mujoco.__version__}")))
-    paths += sorted(set(glob.glob(os.path.join(folder, "libmujoco.so*"))) - set(paths))
+    others = glob.glob(os.path.join(folder, "libmujoco.so*")) + glob.glob(os.path.join(folder, "libmujoco*.dylib"))
+    paths += sorted(set(others) - set(paths))
     if not paths:
-        raise OSError(f"no libmujoco.so* in {folder}")
+        raise OSError(f"no libmujoco.so* or libmujoco*.dylib in {folder}")
     errors = []
     for path in paths:
         try:
