@@ -247,3 +247,19 @@ def test_set_state_then_steps_give_the_same_bits_on_both_paths() -> None:
                                      s.motor_angles, s.motor_velocities, s.mesh_torque, [s.penetration]]))
     assert np.array_equal(np.array(out[0]), np.array(out[1]))
     assert np.array(out[0])[:, -1].max() > 0  # the teeth met
+
+
+def test_the_period_kernels_cache_stamp_covers_the_intrinsics_and_callees() -> None:
+    """Editing plant/_capi.py (the intrinsics), friction.py or sensors.py recompiles the
+    period kernel: their files are in its cache's freshness stamp (mms_twin._jit)."""
+    from mms_twin import _jit
+    from mms_twin.plant import friction, period, sensors
+
+    make()  # compiles or loads run_period
+    dispatcher = period.run_period
+    dispatcher = getattr(dispatcher, "_dispatcher", None) or dispatcher
+    files = _jit._SOURCE_FILES[id(dispatcher)]
+    for module in (_capi, friction, sensors, period):
+        assert os.path.abspath(module.__file__) in files
+    stamp = dispatcher._cache._cache_file._source_stamp
+    assert os.path.abspath(_capi.__file__) in {entry[0] for entry in stamp[1]}
