@@ -594,6 +594,7 @@ class TwinPlant:
         self._penetration = deepest
         if status:
             self._check(deepest)  # raises with the message of the Python path
+            raise RuntimeError(f"compiled period status {status}, but the divergence check passed")
         return Measurement(
             time=self._period_index * self.control_period,
             motor_angles=reading[0],
