@@ -1,4 +1,4 @@
-"""The twin's control period as one compiled call: command, substeps, divergence check.
+"""The twin's control period as one compiled call: command, substeps, check, encoder reading.
 
 :class:`~mms_twin.plant.twin.TwinPlant` takes this path when MuJoCo's C API is usable from
 compiled code and its struct layout verified (:mod:`mms_twin.plant._capi`), and without
@@ -10,7 +10,11 @@ the same order, so they give the same bits (tests/test_capi.py)::
         qfrc_applied[dof_c] = drive_c - T_f,c(qvel[dof_c])               (plant/twin.py docstring)
         mj_step(m, d)
         deepest = max(deepest, -min_i contact[i].dist)                   (m, penetration)
-    check: new MuJoCo warnings, non-finite qpos/qvel
+    check: new MuJoCo warnings, non-finite qpos/qvel, deepest > penetration_limit
+    reading: the encoders of plant/sensors.py on the true angles (+ the period's noise)
+
+and :func:`read_state` is :meth:`~mms_twin.plant.twin.TwinPlant.state`'s ground truth with the
+mesh torques (docs/plant.md, "The closed loop against bare physics").
 
 Everything the period reads or writes is reached through two arrays, so a call unboxes four
 arguments instead of eighteen: ``config`` (int64: the C API's addresses and ``mjData`` offsets,
@@ -100,8 +104,8 @@ def run_period(
     ``config``/``work`` are laid out as the slots above say. ``work[APPLIED:]`` gets the
     clipped command (N·m, motor side; NaN stays NaN, ±inf clips, as plant/twin.py's
     ``_command``). :data:`BAD_COMMAND`: a command is not finite, ``work[BAD]`` the first such
-    motor, nothing stepped, ``ctrl`` untouched. Otherwise the substeps run and
-    the deepest penetration, m (0 without contacts, also in ``work[DEEPEST]``), then
+    motor, nothing stepped, ``ctrl`` untouched. Otherwise the substeps run (the deepest
+    penetration, m, 0 without contacts, is returned and kept in ``work[DEEPEST]``), then
     :data:`NEW_WARNING` if a MuJoCo warning counter exceeds its count in ``config[WARNINGS0:]``,
     :data:`NOT_FINITE` if sum(qpos) + sum(qvel) is not finite, :data:`TOO_DEEP` if the
     penetration is beyond ``work[PENETRATION_LIMIT]``, else :data:`OK` and the encoders are
