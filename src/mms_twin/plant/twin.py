@@ -22,10 +22,14 @@ contact forces: the load column of each contact row of the constraint Jacobian t
 force, summed per pinion (MuJoCo: qfrc_constraint = J_efcᵀ·f_efc, so the four sum to the load's
 constraint torque exactly; any cone, any condim).
 
-Cost (ours: the twin's Python must stay small against ``mj_step``): MuJoCo arrays are held as
-views made once (``qpos``, ``qvel``, ``qfrc_applied``, ``ctrl``, warning counters); per substep
-there is one compiled friction call, ``mj_step`` and a look at the contact depths; the mesh
-torques are computed only when :meth:`TwinPlant.state` asks.
+Cost (ours: the twin's Python must stay small against ``mj_step``): a control period is one
+compiled call (:mod:`mms_twin.plant.period`: command, every substep's friction, ``mj_step``
+through MuJoCo's C API and contact depths, the divergence check, the encoder reading) where
+MuJoCo's C API and struct layout are verified usable from compiled code
+(:mod:`mms_twin.plant._capi`), and :meth:`TwinPlant.state` a second one; otherwise (and with
+``adaptive_substeps``) the same operations run from Python on views made once, per substep one
+compiled friction call, ``mj_step`` and a look at the contact depths. Both paths give the same
+bits. The mesh torques are computed only when :meth:`TwinPlant.state` asks.
 
 After every period the state is checked (non-finite qpos/qvel, any new MuJoCo warning, tooth
 penetration beyond ``penetration_limit``); a failure raises
@@ -223,6 +227,11 @@ class TwinPlant:
         Deepest tooth penetration, m, before the run counts as diverged; default 0.1·module
         (ours: a stable mesh stays well below it at the torque limit, as tests/test_twin.py
         checks under a reversing drive; teeth passing through each other go far deeper).
+    adaptive_substeps : bool, optional
+        Long steps where no tooth can strike (:mod:`mms_twin.plant.substep`; Python period).
+    compiled_period : bool, optional
+        Run each period as one compiled call when this MuJoCo allows it (default); False keeps
+        the Python period (same bits, slower). :attr:`compiled_period` says which is used.
     """
 
     def __init__(
@@ -237,6 +246,7 @@ class TwinPlant:
         torque_limit: float,
         penetration_limit: float | None = None,
         adaptive_substeps: bool = False,
+        compiled_period: bool = True,
     ) -> None:
         if not torque_limit > 0:
             raise ValueError(f"plant.torque_limit must be > 0, got {torque_limit}")
@@ -300,7 +310,75 @@ class TwinPlant:
         self._penetration = 0.0
         self._warnings0: list[int] = self._warning_count.tolist()
         self._reset_done = False
+        self._init_compiled_period(compiled_period)
         self._warm_up()
+
+    def _init_compiled_period(self, wanted: bool) -> None:
+        """The compiled period (plant/period.py) where it can be used: asked for, no adaptive
+        substeps, MuJoCo's C API found and its struct layout verified on this data
+        (plant/_capi.py). Otherwise the period stays in Python, and
+        :attr:`compiled_period_reason` says why."""
+        self._period_config: npt.NDArray[np.int64] | None = None
+        if not wanted:
+            self.compiled_period_reason = "not asked for (compiled_period=False)"
+            return
+        if self._rule is not None:
+            self.compiled_period_reason = "adaptive substeps step in Python"
+            return
+        from mms_twin.plant import _capi, period
+
+        api = _capi.capi()
+        reason = api if isinstance(api, str) else _capi.verify(api, self._model, self._data)
+        if reason is not None:
+            self.compiled_period_reason = reason
+            return
+        self.compiled_period_reason = ""
+        m, P = self._model, period
+        config = P.period_config(
+            api, model_address=m._address, data_address=self._data._address,
+            n_substeps=self.n_substeps,
+        )  # fmt: skip
+        n_warnings = len(self._warnings0)
+        if n_warnings > P.MAX_WARNINGS:
+            self.compiled_period_reason = f"{n_warnings} MuJoCo warning counters, room for {P.MAX_WARNINGS}"
+            return
+        motor_noise, load_noise = self._encoders.noisy
+        config[P.NWARNING], config[P.NQ], config[P.NV] = n_warnings, m.nq, m.nv
+        config[P.FRICTION_ON] = self._friction_on
+        config[P.MOTOR_NOISE], config[P.LOAD_NOISE] = motor_noise, load_noise
+        config[P.LOAD_QPOS], config[P.LOAD_DOF] = self._load_qpos, self._load_dof
+        config[P.ACTUATORS:P.ACTUATORS + N_MOTORS] = self._actuators
+        config[P.MOTOR_QPOS:P.MOTOR_QPOS + N_MOTORS] = self._motor_qpos
+        config[P.MOTOR_DOF:P.MOTOR_DOF + N_MOTORS] = self._motor_dof
+        config[P.FRICTION_DOFS:P.FRICTION_DOFS + N_MOTORS + 1] = self._friction_dofs
+        config[P.CONTACT_ROWS:P.CONTACT_ROWS + 3] = _CONTACT_ROWS
+        work = np.zeros(P.WORK_LENGTH)
+        work[P.LIMIT], work[P.DT], work[P.GEAR_RATIO] = self.torque_limit, self.physics_timestep, self.gear_ratio
+        work[P.PENETRATION_LIMIT] = self.penetration_limit
+        work[P.SCALES:P.SCALES + 6] = self._encoders.scales
+        work[P.PARAMS:] = self._friction_params.ravel()
+        # The held forces, LuGre states and applied torques live in the work array (views).
+        self._drive = work[P.DRIVE:P.DRIVE + N_MOTORS + 1]
+        self._bristle = work[P.BRISTLE:P.BRISTLE + N_MOTORS + 1]
+        self._applied = work[P.APPLIED:P.APPLIED + N_MOTORS]
+        self._encoders.keep_counts_in(work[P.COUNTS:P.COUNTS + N_MOTORS + 1])
+        self._noise = work[P.NOISE:P.NOISE + N_MOTORS + 1]
+        self._encoders_noisy = motor_noise or load_noise
+        self._period_config, self._period_work, self._period = config, work, P
+        self._set_warnings0()
+
+    def __copy__(self) -> TwinPlant:
+        raise TypeError("a TwinPlant cannot be copied (its views and the compiled period's "
+                        "addresses belong to its own MjData): build another one")
+
+    def __deepcopy__(self, memo: dict[int, object]) -> TwinPlant:
+        return self.__copy__()
+
+    @property
+    def compiled_period(self) -> bool:
+        """Whether :meth:`step` runs as one compiled call (plant/period.py); if not,
+        :attr:`compiled_period_reason` says why."""
+        return self._period_config is not None
 
     def _init_long_steps(self, adaptive: bool, friction_motor: FrictionSpec,
                          friction_load: FrictionSpec) -> None:
@@ -316,9 +394,17 @@ class TwinPlant:
         self._stepper = LongStepper(self._model, self._data, contact) if usable else None
 
     def _warm_up(self) -> None:
-        """Call the compiled kernels once on the live arrays (exact runtime types), so loading
-        them from numba's cache is paid here, at build time, not inside the first
-        control period of a timed run. Leaves the state dirty; :meth:`reset` cleans it."""
+        """Call the compiled kernels of the path taken once on the live arrays (exact runtime
+        types), so loading them from numba's cache is paid here, at build time, not inside the
+        first control period of a timed run; the other path's kernels are neither compiled nor
+        loaded. Leaves the state dirty; :meth:`reset` cleans it."""
+        if self._period_config is not None:
+            # A non-finite command returns before stepping: the kernel is loaded, nothing moves.
+            self._period.run_period(self._period_config, self._period_work,
+                                    np.full(N_MOTORS, np.nan), np.empty((2, N_MOTORS)))
+            self.state()
+            self._applied[:] = 0.0
+            return
         _apply_friction(
             self._friction_params, self._qvel, self._qfrc, self._friction_dofs, self._drive,
             self._bristle, self.physics_timestep,
@@ -378,7 +464,7 @@ class TwinPlant:
         self.long_steps = 0
         self._applied[:] = 0.0
         self._penetration = 0.0
-        self._warnings0 = self._warning_count.tolist()
+        self._set_warnings0()
         self._bristle[:] = 0.0
         self._disturbance.reset(disturbance_rng)
         self._reset_done = True
@@ -413,7 +499,7 @@ class TwinPlant:
         self.long_steps = 0
         self._applied[:] = 0.0
         self._penetration = 0.0
-        self._warnings0 = self._warning_count.tolist()
+        self._set_warnings0()
         self._bristle[:] = 0.0
         disturbance_rng, sensor_rng = (np.random.default_rng(0) if rng is None else rng).spawn(2)
         self._disturbance.reset(disturbance_rng)
@@ -421,6 +507,13 @@ class TwinPlant:
             sensor_rng, time=0.0, motor_angles=self.motor_angles(), load_angle=self.load_angle()
         )
         self._reset_done = True
+
+    def _set_warnings0(self) -> None:
+        """The warning counts a new warning is counted against (divergence guard)."""
+        self._warnings0 = self._warning_count.tolist()
+        if self._period_config is not None:
+            at = self._period.WARNINGS0
+            self._period_config[at:at + len(self._warnings0)] = self._warnings0
 
     def step(
         self, motor_torque: npt.NDArray[np.float64], *, extra_load_torque: float = 0.0
@@ -434,6 +527,8 @@ class TwinPlant:
             motor_torque = np.asarray(motor_torque, dtype=np.float64)
         if motor_torque.shape != tau.shape:
             raise ValueError(f"motor_torque must have shape {tau.shape}, got {motor_torque.shape}")
+        if self._period_config is not None:
+            return self._compiled_step(motor_torque, extra_load_torque)
         bad_motor = _command(motor_torque, self.torque_limit, tau, self._ctrl, self._actuators)
         if bad_motor >= 0:
             bad = MOTOR_NAMES[bad_motor]
@@ -474,6 +569,40 @@ class TwinPlant:
             load_angle=float(qpos[self._load_qpos]),
         )
 
+    def _compiled_step(self, motor_torque: npt.NDArray[np.float64], extra_load_torque: float) -> Measurement:
+        """:meth:`step` as one compiled call (plant/period.py): the same operations, the same
+        bits. The disturbance and the encoder noise are drawn before the command is checked
+        (the Python path checks first), which differs only in a period that raises."""
+        load_dist, motor_dist = self._disturbance.torques(self._period_index * self.control_period)
+        drive = self._drive
+        drive[:N_MOTORS] = motor_dist
+        drive[N_MOTORS] = load_dist + float(extra_load_torque)
+        if self._encoders_noisy:
+            self._encoders.draw_noise(self._noise)
+        period, work = self._period, self._period_work
+        reading = np.empty((2, N_MOTORS))  # the measurement's two arrays, one allocation
+        status, deepest, load_reading, load_velocity = period.run_period(
+            self._period_config, work, motor_torque, reading
+        )
+        if status == period.BAD_COMMAND:
+            bad = MOTOR_NAMES[int(work[period.BAD])]
+            t = self.time
+            raise PlantDivergedError(
+                f"non-finite torque command for {bad} at t = {t:.6g} s", time=t, where=f"{bad} command"
+            )
+        self._period_index += 1
+        self._penetration = deepest
+        if status:
+            self._check(deepest)  # raises with the message of the Python path
+            raise RuntimeError(f"compiled period status {status}, but the divergence check passed")
+        return Measurement(
+            time=self._period_index * self.control_period,
+            motor_angles=reading[0],
+            motor_velocities=reading[1],
+            load_angle=load_reading,
+            load_velocity=load_velocity,
+        )
+
     def _adaptive_substeps(self) -> float:
         """The period's substeps with ``adaptive_substeps``: each pair of them one long step
         where :class:`~mms_twin.plant.substep.LongStepRule` allows it (plant/substep.py), else
@@ -506,6 +635,22 @@ class TwinPlant:
 
     def state(self) -> PlantState:
         """Ground truth now (see :class:`~mms_twin.plant.base.PlantState`); every array new."""
+        if self._period_config is not None:
+            out = np.empty((5, N_MOTORS))  # one allocation; the rows are the state's arrays
+            load_angle, load_velocity = self._period.read_state(
+                self._period_config, self._period_work, self._geom_pinion, out
+            )
+            return PlantState(
+                time=self._period_index * self.control_period,
+                load_angle=load_angle,
+                load_velocity=load_velocity,
+                motor_angles=out[0],
+                motor_velocities=out[1],
+                motor_torque=out[3],
+                backlash=out[2],
+                mesh_torque=out[4],
+                penetration=self._penetration,
+            )
         out = np.empty((4, N_MOTORS))  # one allocation; the rows are the state's arrays
         load_angle, load_velocity = _read_state(
             self._qpos, self._qvel, self._motor_qpos, self._motor_dof, self._load_qpos,
@@ -533,7 +678,9 @@ class TwinPlant:
         array.
         """
         out = np.zeros(N_MOTORS)
-        if self._data.nefc:
+        if self._period_config is not None:
+            self._period.mesh_torque(self._period_config, self._geom_pinion, out)
+        elif self._data.nefc:
             self._mesh_kernel(out)
         return out
 
