@@ -29,7 +29,7 @@ LUGRE_MOTOR = FrictionSpec(model="lugre", coulomb=0.02, static=0.03, stribeck_ve
 STRIBECK_LOAD = FrictionSpec(model="stribeck", coulomb=0.3, static=0.4, smoothing_velocity=0.01)
 
 
-def make(**kw) -> TwinPlant:
+def make(plant_type: type[TwinPlant] = TwinPlant, **kw) -> TwinPlant:
     args = dict(
         control_period=PERIOD,
         friction_motor=LUGRE_MOTOR,
@@ -39,7 +39,7 @@ def make(**kw) -> TwinPlant:
         torque_limit=5.0,
     )
     args.update(kw)
-    return TwinPlant(GearTrainSpec(), **args)
+    return plant_type(GearTrainSpec(), **args)
 
 
 def drive(k: int) -> np.ndarray:
@@ -263,3 +263,30 @@ def test_the_period_kernels_cache_stamp_covers_the_intrinsics_and_callees() -> N
         assert os.path.abspath(module.__file__) in files
     stamp = dispatcher._cache._cache_file._source_stamp
     assert os.path.abspath(_capi.__file__) in {entry[0] for entry in stamp[1]}
+
+
+def test_a_run_whose_arena_fills_goes_on_in_python_with_the_same_bits() -> None:
+    """A fatal MuJoCo error reaches Python only through the bindings: once the arena's use passes
+    the guard, the twin leaves the compiled period mid-run, and every number stays the same."""
+    from mms_twin.plant.twin import ARENA_GUARD
+
+    reference = make()
+    expected = run(reference, 600)
+    assert reference.compiled_period  # this run stays far below the guard
+    assert reference.data.maxuse_arena < ARENA_GUARD * reference.model.narena
+
+    class FillingArena(TwinPlant):
+        """The guard crossed at period 300 (the arena's use of this model is flat, so a real
+        crossing cannot be staged)."""
+
+        def step(self, motor_torque, **kw):
+            if round(self.time / PERIOD) == 300:
+                self._arena_guard = -1.0
+            return super().step(motor_torque, **kw)
+
+    guarded = make(FillingArena)
+    rows = run(guarded, 600)
+    assert not guarded.compiled_period and "left at t = 0.301 s" in guarded.compiled_period_reason
+    for k, (a, b) in enumerate(zip(expected, rows, strict=True)):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert np.array_equal(x, y), f"period {k}, quantity {i}: {x} != {y}"

@@ -32,7 +32,8 @@ Differences from the bindings' ``mujoco.mj_step`` (python/mujoco/functions.cc): 
 release the GIL (the compiled period is ``nogil`` too) and catch a MuJoCo *fatal* error
 (``mju_error``) as ``mujoco.FatalError`` by a thread-local log handler and ``longjmp``; called
 from compiled code a fatal error goes to MuJoCo's global handler, which prints it and ends the
-process. Warnings (the divergence guard's ``mjWARN_*`` counters) are the same on both paths.
+process (so :class:`~mms_twin.plant.twin.TwinPlant` goes back to the bindings once MuJoCo's
+arena passes ``twin.ARENA_GUARD`` of its size, long before it could be exhausted). Warnings (the divergence guard's ``mjWARN_*`` counters) are the same on both paths.
 """
 
 from __future__ import annotations

@@ -68,6 +68,11 @@ def whole_substeps(control_period: float, physics_timestep: float) -> int:
     return n
 
 
+ARENA_GUARD = 0.25
+"""Share of MuJoCo's arena (``narena``) whose use (``maxuse_arena``) sends a run from the compiled
+period back to the bindings' ``mj_step`` (:meth:`TwinPlant._leave_compiled_period`); the
+default model uses ~0.15 % of it."""
+
 _CONTACT_ROWS = (
     int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS),
     int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL),
@@ -365,7 +370,20 @@ class TwinPlant:
         self._noise = work[P.NOISE:P.NOISE + N_MOTORS + 1]
         self._encoders_noisy = motor_noise or load_noise
         self._period_config, self._period_work, self._period = config, work, P
+        self._arena_guard = ARENA_GUARD * m.narena
         self._set_warnings0()
+
+    def _leave_compiled_period(self) -> None:
+        """Go on in Python (same arrays, same bits) once MuJoCo's arena is filling: a fatal
+        MuJoCo error (``mju_error``, e.g. the arena exhausted by contacts) reaches Python as
+        ``mujoco.FatalError`` only through the bindings; from compiled code it would end the
+        process (plant/_capi.py)."""
+        used = self._data.maxuse_arena / self._model.narena
+        self._period_config = None
+        self.compiled_period_reason = (
+            f"left at t = {self.time:.6g} s: MuJoCo's arena {used:.0%} used (more than "
+            f"{ARENA_GUARD:.0%}), and a fatal MuJoCo error must reach Python"
+        )
 
     def __copy__(self) -> TwinPlant:
         raise TypeError("a TwinPlant cannot be copied (its views and the compiled period's "
@@ -595,6 +613,8 @@ class TwinPlant:
         if status:
             self._check(deepest)  # raises with the message of the Python path
             raise RuntimeError(f"compiled period status {status}, but the divergence check passed")
+        if self._data.maxuse_arena > self._arena_guard:
+            self._leave_compiled_period()
         return Measurement(
             time=self._period_index * self.control_period,
             motor_angles=reading[0],
