@@ -660,22 +660,14 @@ class TwinPlant:
             load_angle, load_velocity = self._period.read_state(
                 self._period_config, self._period_work, self._geom_pinion, out
             )
-            return PlantState(
-                time=self._period_index * self.control_period,
-                load_angle=load_angle,
-                load_velocity=load_velocity,
-                motor_angles=out[0],
-                motor_velocities=out[1],
-                motor_torque=out[3],
-                backlash=out[2],
-                mesh_torque=out[4],
-                penetration=self._penetration,
-            )
-        out = np.empty((4, N_MOTORS))  # one allocation; the rows are the state's arrays
-        load_angle, load_velocity = _read_state(
-            self._qpos, self._qvel, self._motor_qpos, self._motor_dof, self._load_qpos,
-            self._load_dof, self.gear_ratio, self._applied, out,
-        )  # fmt: skip
+            mesh_torque = out[4]
+        else:
+            out = np.empty((4, N_MOTORS))
+            load_angle, load_velocity = _read_state(
+                self._qpos, self._qvel, self._motor_qpos, self._motor_dof, self._load_qpos,
+                self._load_dof, self.gear_ratio, self._applied, out,
+            )  # fmt: skip
+            mesh_torque = self.mesh_torque()
         return PlantState(
             time=self._period_index * self.control_period,
             load_angle=load_angle,
@@ -684,7 +676,7 @@ class TwinPlant:
             motor_velocities=out[1],
             motor_torque=out[3],
             backlash=out[2],
-            mesh_torque=self.mesh_torque(),
+            mesh_torque=mesh_torque,
             penetration=self._penetration,
         )
 
