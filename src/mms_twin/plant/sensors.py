@@ -123,10 +123,10 @@ class Encoders:
         self._scales = np.array([self._m_inv_q, self._l_inv_q, self._m_q, self._l_q, self._m_vel, self._l_vel])
         self._previous = np.zeros(N_MOTORS + 1)  # last counts: motors, then the load
 
-    def _count(
+    def _with_noise(
         self, motor_angles: npt.NDArray[np.float64], load_angle: float
     ) -> tuple[npt.NDArray[np.float64], float]:
-        """Counts (float64, exact integers up to 2^53) of the noisy angles; a new motor array."""
+        """The angles plus this reading's noise (drawn motors first, then the load)."""
         rng = self._rng
         if rng is None:
             raise RuntimeError("Encoders.reset(rng, ...) must be called before read()")
@@ -134,6 +134,13 @@ class Encoders:
             motor_angles = motor_angles + self._m_std * rng.standard_normal(N_MOTORS)
         if self._l_std > 0.0:
             load_angle = load_angle + self._l_std * float(rng.standard_normal())
+        return motor_angles, load_angle
+
+    def _count(
+        self, motor_angles: npt.NDArray[np.float64], load_angle: float
+    ) -> tuple[npt.NDArray[np.float64], float]:
+        """Counts (float64, exact integers up to 2^53) of the noisy angles; a new motor array."""
+        motor_angles, load_angle = self._with_noise(motor_angles, load_angle)
         counts = motor_angles * self._m_inv_q
         np.floor(counts, out=counts)  # in place: read() runs every tick, temporaries cost
         return counts, math.floor(load_angle * self._l_inv_q)
@@ -203,13 +210,7 @@ class Encoders:
         ``motor_angles`` shape (4,), rad, motor side; ``load_angle`` rad. The returned arrays are
         new (never views of the inputs or of internal state).
         """
-        rng = self._rng
-        if rng is None:
-            raise RuntimeError("Encoders.reset(rng, ...) must be called before read()")
-        if self._m_std > 0.0:
-            motor_angles = motor_angles + self._m_std * rng.standard_normal(N_MOTORS)
-        if self._l_std > 0.0:
-            load_angle = load_angle + self._l_std * float(rng.standard_normal())
+        motor_angles, load_angle = self._with_noise(motor_angles, load_angle)
         if type(motor_angles) is not np.ndarray or motor_angles.dtype != np.float64:
             motor_angles = np.asarray(motor_angles, dtype=np.float64)
         out = np.empty((2, N_MOTORS))
