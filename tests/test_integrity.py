@@ -263,16 +263,16 @@ def test_compare_marks_a_diverged_run_in_its_table(tmp_path):
 
 
 def test_compare_marks_an_errored_run_and_keeps_the_others(tmp_path, monkeypatch):
-    from mms_twin.run import compare as compare_module
+    from mms_twin.run import runner as runner_module
 
-    real = compare_module.run_scenario
+    real = runner_module.run_scenario
 
     def flaky(scenario, **kwargs):
         if scenario.controller == "pid":
             raise RuntimeError("boom in the worker")
         return real(scenario, **kwargs)
 
-    monkeypatch.setattr(compare_module, "run_scenario", flaky)
+    monkeypatch.setattr(runner_module, "run_scenario", flaky)  # imported by each run
     path = write_scenario(tmp_path, duration=0.2)
     code, _, _ = cli("compare", path, "--controllers", "pid,proposed", "--out", tmp_path / "cmp", "--jobs", "1")
     assert code == ExitCode.INTERNAL

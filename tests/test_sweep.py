@@ -19,7 +19,7 @@ from mms_twin.cli import main
 from mms_twin.io.sweep_report import read_results_table
 from mms_twin.plant.base import PlantDivergedError
 from mms_twin.plant.lumped import LumpedPlant
-from mms_twin.run import sweep as sweep_module
+from mms_twin.run import runner as runner_module
 from mms_twin.run.executor import WorkerLost, map_unordered
 from mms_twin.run.sweep import run_sweep
 from mms_twin.run.sweep_progress import SweepProgress
@@ -177,7 +177,7 @@ def test_a_diverging_or_raising_point_is_recorded_and_the_sweep_goes_on(tmp_path
     text = SWEEP.replace("seeds = 2", "seeds = 1").replace(
         '"reference.amplitude" = [0.1, 0.2]', '"plant.torque_limit" = [5.0, 6.0]')
     sweep = load_sweep(write_sweep(tmp_path, text))
-    real = sweep_module.run_scenario
+    real = runner_module.run_scenario
 
     def flaky(scenario, **kw):
         if scenario.plant.torque_limit == 6.0 and scenario.controller == "pid":
@@ -188,7 +188,7 @@ def test_a_diverging_or_raising_point_is_recorded_and_the_sweep_goes_on(tmp_path
                 return real(scenario, **kw)
         return real(scenario, **kw)
 
-    monkeypatch.setattr(sweep_module, "run_scenario", flaky)
+    monkeypatch.setattr(runner_module, "run_scenario", flaky)  # imported by each run
     outcome = quiet_run(sweep, tmp_path / "out", jobs=1)
     status = {(r["plant.torque_limit"], r["controller"]): (r["status"], r["message"]) for r in outcome.rows}
     assert status[(5.0, "pid")][0] == "ok" and status[(5.0, "proposed")][0] == "ok"
@@ -350,14 +350,14 @@ def test_an_unreachable_scheduler_is_exit_2_in_one_line(tmp_path, capsys):
 def test_sweep_quiet_prints_no_progress_but_names_failed_runs_and_the_result(tmp_path, capsys, monkeypatch):
     text = SWEEP.replace("seeds = 2", "seeds = 1")
     path = write_sweep(tmp_path, text)
-    real = sweep_module.run_scenario
+    real = runner_module.run_scenario
 
     def flaky(scenario, **kw):
         if scenario.reference.amplitude == 0.2 and scenario.controller == "pid":
             raise ValueError("synthetic failure")
         return real(scenario, **kw)
 
-    monkeypatch.setattr(sweep_module, "run_scenario", flaky)
+    monkeypatch.setattr(runner_module, "run_scenario", flaky)  # imported by each run
     code = main(["sweep", str(path), "--out", str(tmp_path / "q"), "--jobs", "1", "--quiet"])
     out, err = capsys.readouterr()
     assert code == 4

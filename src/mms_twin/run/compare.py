@@ -30,7 +30,6 @@ from mms_twin.io.results import read_trace, write_json
 from mms_twin.io.run_dir import claim_output_dir
 from mms_twin.io.trace import standard_columns
 from mms_twin.run.executor import WorkerLost, map_unordered
-from mms_twin.run.runner import run_scenario
 from mms_twin.run.scenario import Scenario, parse_scenario
 
 
@@ -45,6 +44,8 @@ def _run_one(scenario_data: dict[str, Any], controller: str, seed: int, out_dir:
     An exception becomes a summary with ``termination = "errored"`` and the reason as
     ``message`` (no metrics), so one failing run does not cost the others theirs.
     """
+    from mms_twin.run.runner import run_scenario  # here: a parent with --jobs > 1 never needs it
+
     try:
         scenario = parse_scenario({**scenario_data, "seed": seed}).with_controller(controller)
         outcome = run_scenario(scenario, out_dir=out_dir, quiet=True, command=command,
@@ -103,6 +104,7 @@ def write_report(
     out_dir: str | Path,
     scenario_name: str,
     command: str,
+    processes: int = 1,
 ) -> dict[str, Path]:
     """The comparison files from finished runs, without simulating (``compare`` and ``report``).
 
@@ -114,6 +116,8 @@ def write_report(
         table, whiskers on ``metrics.png``) and every run's metrics in ``comparison_seeds.json``.
         The plots show each label's first run. A label whose runs did not all complete is marked
         in the table (diverged, interrupted, errored) with the first such run's message.
+    processes : int
+        Processes the plots may be drawn in at once (:func:`mms_twin.io.report.write_comparison`).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -152,6 +156,7 @@ def write_report(
         spread=spread,
         steady_start=float((with_scenario.get("scenario") or {}).get("check", {}).get("steady_start", 0.0)),
         status=status,
+        processes=processes,
     )
 
 
@@ -272,5 +277,6 @@ def _compare_into(
         out_dir=out_dir,
         scenario_name=scenario.name,
         command=command,
+        processes=1 if scheduler else jobs,  # the cores the runs used are free now
     )
     return {name: summaries[(name, first)] for name in controllers}

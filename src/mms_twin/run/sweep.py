@@ -41,7 +41,6 @@ from typing import Any, TextIO
 
 from mms_twin.io.results import write_json
 from mms_twin.run.executor import WorkerLost, map_unordered
-from mms_twin.run.runner import run_scenario
 from mms_twin.run.scenario import parse_scenario
 from mms_twin.run.sweep_progress import SweepProgress
 from mms_twin.run.sweep_spec import Sweep, SweepError
@@ -89,6 +88,10 @@ def _run_task(run_id: str, scenario_data: Mapping[str, Any], run_dir: str) -> di
     MuJoCo objects are built here from the resolved scenario dict; what returns is plain data.
     """
     start, cpu_start = time.perf_counter(), time.process_time()
+    # imported here, not at the top: with --jobs > 1 the parent never runs a scenario, and not
+    # importing MuJoCo and the plant leaves its core to the fork server's start-up
+    from mms_twin.run.runner import run_scenario
+
     result: dict[str, Any]
     # The run's folder is the sweep's own (content-addressed); only a run that has no result, or
     # errored, gets here, so what an earlier attempt left there is cleared for run_scenario, which
@@ -244,6 +247,8 @@ def run_sweep(
     todo = {rid: (rid, spec.scenario, str(out / "runs" / rid))
             for rid, spec in specs_by_id.items() if rid not in results}
     reused = len(results)
+    # the report's plots may use as many processes as the runs could (mms_twin.io.forked)
+    report_processes = 1 if scheduler else jobs or os.cpu_count() or 1
     jobs = min(jobs or os.cpu_count() or 1, max(len(todo), 1))
     if not quiet:
         log(f"{sweep.name}: {len(sweep.points)} points x {len(sweep.controllers)} controllers x "
@@ -276,7 +281,8 @@ def run_sweep(
     finally:
         progress.close()
     rows = [_row(spec, results[spec.run_id]) for spec in sweep.runs if spec.run_id in results]
-    _write_results(out, sweep, rows, command=command, report=report and exit_code == EXIT_OK)
+    _write_results(out, sweep, rows, command=command, report=report and exit_code == EXIT_OK,
+                   processes=report_processes)
     if exit_code == EXIT_OK:
         statuses = {r["status"] for r in rows}
         exit_code = EXIT_ERROR if "error" in statuses else EXIT_DIVERGED if "diverged" in statuses else EXIT_OK
@@ -286,7 +292,8 @@ def run_sweep(
     return SweepOutcome(out, tuple(rows), reused, len(results) - reused, exit_code)
 
 
-def _write_results(out: Path, sweep: Sweep, rows: list[dict[str, Any]], *, command: str, report: bool) -> None:
+def _write_results(out: Path, sweep: Sweep, rows: list[dict[str, Any]], *, command: str, report: bool,
+                   processes: int = 1) -> None:
     from mms_twin.io.sweep_report import write_results_table, write_sweep_report
 
     write_results_table(out / "results.parquet", rows, axes=sweep.axes)
@@ -296,4 +303,5 @@ def _write_results(out: Path, sweep: Sweep, rows: list[dict[str, Any]], *, comma
             title=sweep.name, n_seeds=len(sweep.seeds),
             command=command or f"mms-twin sweep {shlex.quote(str(sweep.path))} --out "
             f"{shlex.quote(str(out))} --resume",
+            processes=processes,
         )

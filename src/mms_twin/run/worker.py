@@ -16,7 +16,10 @@ The fork server is started with
   below any library's threading threshold, so their results do not depend on it;
 - the folder that holds the parent's ``mms_twin`` package first on ``PYTHONPATH`` unless it is
   a site-packages folder, so the server preloads the same code the parent runs (a source tree,
-  not another, installed copy).
+  not another, installed copy);
+- :data:`NO_GL` unless the caller set ``MUJOCO_GL``: a worker never renders, and with OpenGL
+  enabled ``import mujoco`` loads GLFW, whose Python package starts a second interpreter to ask
+  the library's version (~40 ms of the server's start-up, before any run can begin).
 
 Nothing here imports Rerun, pyarrow or matplotlib: a sweep run without ``trace`` or
 ``recording`` needs none of them (they are imported in the worker when a run asks for them).
@@ -27,7 +30,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["PRELOAD_MODULE", "THREAD_CAPS", "server_environment", "warm_up"]
+__all__ = ["NO_GL", "PRELOAD_MODULE", "THREAD_CAPS", "server_environment", "warm_up"]
 
 PRELOAD_MODULE = "mms_twin.run._worker_preload"
 """The module the fork server imports before it forks any worker."""
@@ -42,15 +45,18 @@ THREAD_CAPS = {
 }
 """Thread-pool sizes the fork server (hence every worker) starts with, unless already set."""
 
+NO_GL = {"MUJOCO_GL": "disable"}
+"""MuJoCo without OpenGL (no renderer, no GLFW) in the fork server, unless already set."""
+
 
 def server_environment(environ: dict[str, str] | None = None) -> dict[str, str]:
     """The variables to set (on top of ``environ``, default ``os.environ``) while the fork server
-    is started: :data:`THREAD_CAPS` not already set, and ``PYTHONPATH`` led by the folder that
-    holds this ``mms_twin`` package (unless that is a site-packages folder)."""
+    is started: :data:`THREAD_CAPS` and :data:`NO_GL` not already set, and ``PYTHONPATH`` led by
+    the folder that holds this ``mms_twin`` package (unless that is a site-packages folder)."""
     import site
 
     environ = dict(os.environ if environ is None else environ)
-    updates = {k: v for k, v in THREAD_CAPS.items() if k not in environ}
+    updates = {k: v for k, v in {**THREAD_CAPS, **NO_GL}.items() if k not in environ}
     root = str(Path(__file__).resolve().parents[2])
     installed = {str(Path(p).resolve()) for p in [*site.getsitepackages(), site.getusersitepackages()]}
     path = [p for p in environ.get("PYTHONPATH", "").split(os.pathsep) if p]
