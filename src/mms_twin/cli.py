@@ -11,13 +11,14 @@ is the one place that turns exceptions into these codes.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import shlex
 import signal
 import sys
 import traceback
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from mms_twin.exit_codes import ExitCode, InvalidInput, interrupt_code, terminate_on_sigterm
@@ -216,8 +217,14 @@ def _start_local_workers(args: argparse.Namespace, *, runs: int | None = None) -
     validates its input."""
     if args.scheduler or min(args.jobs or os.cpu_count() or 1, runs or 2) <= 1:
         return
+    from mms_twin.io.forked import COORDINATOR_ENV
     from mms_twin.run.executor import start_local_workers
 
+    if not {"numpy", "pyarrow"} & sys.modules.keys():
+        # This process only coordinates now: without BLAS or allocator threads of its own it
+        # stays single-threaded, so its report may fork to draw the plots on the idle cores.
+        for key, value in COORDINATOR_ENV.items():
+            os.environ.setdefault(key, value)
     start_local_workers()
 
 
@@ -777,6 +784,22 @@ def _add_usability_parsers(parser: argparse.ArgumentParser, sub) -> None:
                     decorate(child, name)
 
 
+@contextlib.contextmanager
+def _without_gl(renders: bool) -> Iterator[None]:
+    """``MUJOCO_GL=disable`` while a command that does not render runs, unless it is set or MuJoCo
+    is imported already (it reads the variable at import). Only ``model render`` draws with
+    OpenGL; without it ``import mujoco`` skips GLFW, whose Python package starts a second
+    interpreter to ask the library's version (~40 ms of every command's start-up)."""
+    if renders or "MUJOCO_GL" in os.environ or "mujoco" in sys.modules:
+        yield
+        return
+    os.environ["MUJOCO_GL"] = "disable"
+    try:
+        yield
+    finally:
+        os.environ.pop("MUJOCO_GL", None)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; the only place exceptions become exit codes (docs/contracts.md)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -784,7 +807,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     previous = terminate_on_sigterm()
     try:
         args = build_parser().parse_args(argv)  # usage errors: argparse's SystemExit(2)
-        return int(args.func(args, argv))
+        with _without_gl(getattr(args, "model_command", None) == "render"):
+            return int(args.func(args, argv))
     except KeyboardInterrupt as exc:
         code = interrupt_code(exc)
         by = "SIGTERM" if code == ExitCode.TERMINATED else "SIGINT"

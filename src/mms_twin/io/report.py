@@ -24,6 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from mms_twin.interface import N_MOTORS
+from mms_twin.io.forked import run_in_forks
 from mms_twin.io.metrics import reversal_indices
 from mms_twin.io.results import atomic_path, write_json
 from mms_twin.io.trace import motor_columns
@@ -171,6 +172,7 @@ def write_comparison(
     spread: Mapping[str, Mapping[str, Mapping[str, float]]] | None = None,
     steady_start: float = 0.0,
     status: Mapping[str, str] | None = None,
+    processes: int = 1,
 ) -> dict[str, Path]:
     """Write the comparison files for one scenario run with several controllers.
 
@@ -197,6 +199,9 @@ def write_comparison(
         this time (and ρ∞), the start-up transient clipped and its peak noted.
     status : mapping controller name -> str, optional
         How each controller's run ended (see :func:`markdown_table`); default all completed.
+    processes : int, optional
+        Draw the three plots in up to this many processes at once (forked copies of this one
+        where that is safe, :func:`mms_twin.io.forked.run_in_forks`); the files are the same.
 
     Returns
     -------
@@ -223,9 +228,15 @@ def write_comparison(
     with atomic_path(out / "comparison.md") as tmp:
         tmp.write_text(md, encoding="utf-8")
     paths["markdown"] = out / "comparison.md"
-    paths["error_plot"] = _save(_error_figure(traces, scenario_name, steady_start), out / "error.png")
-    paths["reversal_plot"] = _save(_reversal_figure(traces, scenario_name, backlash_half_width), out / "reversal.png")
-    paths["metrics_plot"] = _save(_metrics_figure(metrics, scenario_name, spread), out / "metrics.png")
+    paths["error_plot"], paths["reversal_plot"], paths["metrics_plot"] = (
+        out / "error.png", out / "reversal.png", out / "metrics.png")
+    plots = [
+        lambda: _save(_error_figure(traces, scenario_name, steady_start), paths["error_plot"]),
+        lambda: _save(_reversal_figure(traces, scenario_name, backlash_half_width), paths["reversal_plot"]),
+        lambda: _save(_metrics_figure(metrics, scenario_name, spread), paths["metrics_plot"]),
+    ]
+    groups = max(1, min(processes, len(plots)))
+    run_in_forks([lambda k=k: [plot() for plot in plots[k::groups]] for k in range(groups)])
     return paths
 
 

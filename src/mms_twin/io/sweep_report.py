@@ -17,9 +17,10 @@ Plots use matplotlib's object API on an Agg canvas (no global backend, no displa
 
 from __future__ import annotations
 
+import functools
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +28,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from mms_twin.io.forked import run_in_forks
 from mms_twin.io.report import TABLE_COLUMNS
 from mms_twin.io.results import atomic_path
 
@@ -221,8 +223,13 @@ def line_plot(ax: Any, rows: Sequence[Mapping[str, Any]], *, axis: str, controll
 
 def write_sweep_report(out_dir: str | os.PathLike[str], rows: Sequence[Mapping[str, Any]], *,
                        axes: Sequence[str], controllers: Sequence[str], metrics: Sequence[str],
-                       title: str, n_seeds: int, command: str) -> dict[str, Path]:
-    """Write ``comparison.md`` and the plots of a sweep into ``out_dir``; returns name -> path."""
+                       title: str, n_seeds: int, command: str, processes: int = 1) -> dict[str, Path]:
+    """Write ``comparison.md`` and the plots of a sweep into ``out_dir``; returns name -> path.
+
+    With ``processes`` above 1 the plots are split into that many groups drawn at once, in
+    forked copies of this process where that is safe (:func:`mms_twin.io.forked.run_in_forks`);
+    the files are the same either way.
+    """
     out = Path(out_dir)
     paths: dict[str, Path] = {}
     text = comparison_markdown(rows, axes=axes, controllers=controllers, metrics=metrics,
@@ -230,20 +237,41 @@ def write_sweep_report(out_dir: str | os.PathLike[str], rows: Sequence[Mapping[s
     with atomic_path(out / "comparison.md") as tmp:
         tmp.write_text(text, encoding="utf-8")
     paths["markdown"] = out / "comparison.md"
+    plots: list[Callable[[], Path]] = []
     if len(axes) == 1:
         for metric in metrics:
-            fig = _figure(6.4, 4.0)
-            ax = fig.add_subplot()
-            line_plot(ax, rows, axis=axes[0], controllers=controllers, metric=metric)
-            ax.set_title(f"{title}: mean over seeds, band min–max (x: a run did not complete)", fontsize=9)
-            ax.legend(fontsize=8)
-            paths[metric] = save_figure(fig, out / f"{metric}.png")
+            paths[metric] = out / f"{metric}.png"
+            plots.append(functools.partial(_line_figure, paths[metric], rows, axis=axes[0],
+                                           controllers=controllers, metric=metric, title=title))
     elif len(axes) == 2:
         for metric in metrics:
-            paths[f"{metric}_heatmap"] = save_figure(
-                _heatmaps(rows, axes=axes, controllers=controllers, metric=metric, title=title),
-                out / f"{metric}_heatmap.png")
+            paths[f"{metric}_heatmap"] = out / f"{metric}_heatmap.png"
+            plots.append(functools.partial(_heatmap_figure, paths[f"{metric}_heatmap"], rows, axes=axes,
+                                           controllers=controllers, metric=metric, title=title))
+    groups = max(1, min(processes, len(plots)))
+    run_in_forks([functools.partial(_draw_all, plots[k::groups]) for k in range(groups)])
     return paths
+
+
+def _draw_all(plots: Sequence[Callable[[], Path]]) -> None:
+    for plot in plots:
+        plot()
+
+
+def _line_figure(path: Path, rows: Sequence[Mapping[str, Any]], *, axis: str, controllers: Sequence[str],
+                 metric: str, title: str) -> Path:
+    fig = _figure(6.4, 4.0)
+    ax = fig.add_subplot()
+    line_plot(ax, rows, axis=axis, controllers=controllers, metric=metric)
+    ax.set_title(f"{title}: mean over seeds, band min–max (x: a run did not complete)", fontsize=9)
+    if ax.get_legend_handles_labels()[0]:  # no line where no run has the metric (a short run)
+        ax.legend(fontsize=8)
+    return save_figure(fig, path)
+
+
+def _heatmap_figure(path: Path, rows: Sequence[Mapping[str, Any]], *, axes: Sequence[str],
+                    controllers: Sequence[str], metric: str, title: str) -> Path:
+    return save_figure(_heatmaps(rows, axes=axes, controllers=controllers, metric=metric, title=title), path)
 
 
 def _heatmaps(rows: Sequence[Mapping[str, Any]], *, axes: Sequence[str], controllers: Sequence[str],
