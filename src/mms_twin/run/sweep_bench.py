@@ -17,7 +17,7 @@
   its resident memory after runs 1, 10, 50 and the last.
 - with ``--cli``: the same sweep as whole ``mms-twin sweep --jobs 1`` and ``--jobs 2`` commands,
   each a new process, end to end (imports, validation, the runs, ``results.parquet``, the report
-  and its plots, which run in one process whatever ``--jobs`` is), ``--cli-repeats`` alternating
+  and its plots, drawn in up to ``--jobs`` processes), ``--cli-repeats`` alternating
   pairs (default 3), each pair's ratio and the median. This is the comparison a user makes; the
   in-process one above gives ``--jobs 1`` a process that has already paid its start-up.
 

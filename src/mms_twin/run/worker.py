@@ -70,7 +70,9 @@ def warm_up() -> None:
     """Import what a run needs and load every compiled kernel: a few ticks of ``proposed`` (the
     controller with the most kernels: CHD, WESN) on the twin and on the lumped plant, in memory
     (no files). Then move every object into the permanent GC generation (``gc.freeze``), so the
-    forked workers' collections do not touch, hence copy, the server's pages.
+    forked workers' collections do not touch, hence copy, the server's pages. No full collection
+    first: it finds ~30 unreachable objects among ~140 000 and costs 40–80 ms, all of it before
+    the first worker can start.
 
     Never raises: a warm-up that fails only costs the workers the time it would have saved, and
     the run itself reports what is wrong.
@@ -90,5 +92,4 @@ def warm_up() -> None:
             execute(scenario, out_dir=None, quiet=True)
     except Exception:  # noqa: BLE001 - see the docstring
         pass
-    gc.collect()
     gc.freeze()
