@@ -125,6 +125,28 @@ def test_geometry_changes_reach_the_model() -> None:
     assert full[load, motor] == 0.0
 
 
+def _saved(m: mujoco.MjModel) -> bytes:
+    buffer = np.zeros(mujoco.mj_sizeModel(m), dtype=np.uint8)
+    mujoco.mj_saveModel(m, None, buffer)
+    return buffer.tobytes()
+
+
+def test_build_model_compiles_once_per_geometry_and_hands_out_copies_of_their_own() -> None:
+    from mms_twin.plant import mjcf
+
+    g = GearTrainSpec(circular_backlash=0.7e-3)
+    hits = mjcf._compiled.cache_info().hits
+    first, second = build_model(g), build_model(g)
+    assert mjcf._compiled.cache_info().hits >= hits + 1  # the second came from the cache
+    assert first is not second
+    assert _saved(first) == _saved(second) == _saved(mjcf.build_spec(g).compile())  # same bits
+    first.opt.timestep = 1e-3  # a caller's edit stays in its copy
+    first.geom_friction[:] = 0.0
+    third = build_model(g)
+    assert third.opt.timestep == g.physics_timestep and third.geom_friction.any()
+    assert _saved(build_model(GearTrainSpec(circular_backlash=0.8e-3))) != _saved(third)
+
+
 def test_tooth_contacts_stay_above_the_cut_root_of_the_collision_teeth() -> None:
     """The collision teeth leave out the root below the lowest point a mating tip reaches
     (GearTrainSpec.collision_profile); under a reversing drive that turns the load through many

@@ -23,6 +23,8 @@ teeth pass through each other in the prototype).
 
 from __future__ import annotations
 
+import copy
+import functools
 import math
 from pathlib import Path
 
@@ -192,8 +194,19 @@ def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
 
 
 def build_model(geometry: GearTrainSpec | None = None) -> mujoco.MjModel:
-    """Compile the gear train for ``geometry`` (default rig if None)."""
-    return build_spec(GearTrainSpec() if geometry is None else geometry).compile()
+    """The gear train compiled for ``geometry`` (default rig if None): a model of the caller's
+    own, which it may edit (then ``mujoco.mj_setConst``).
+
+    Each is a copy (``mj_copyModel``, ~0.3 ms) of one model compiled once per geometry in this
+    process (~7 ms): a sweep's runs mostly share their geometry, and the copy has the same bits.
+    """
+    return copy.copy(_compiled(GearTrainSpec() if geometry is None else geometry))
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled(geometry: GearTrainSpec) -> mujoco.MjModel:
+    """The compiled model of ``geometry``, never handed out (:func:`build_model` copies it)."""
+    return build_spec(geometry).compile()
 
 
 def to_xml(geometry: GearTrainSpec | None = None) -> str:

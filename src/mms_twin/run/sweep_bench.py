@@ -13,6 +13,8 @@
   the workers do the same work as the single process, nothing more.
 - **overhead per run**: of the ``--jobs 1`` sweep, (sweep wall time − Σ closed-loop time) / Σ
   closed-loop time: model build, metrics, files and bookkeeping beyond the simulation itself.
+  The warm-up also imports what ``results.parquet`` needs (pyarrow, ~0.05–0.2 s once per
+  process, printed apart), so a cost paid once per sweep is not spread over its 8 runs.
 - **worker memory**: one worker process runs ``--memory-runs`` short runs (0.5 s simulated);
   its resident memory after runs 1, 10, 50 and the last.
 - with ``--cli``: the same sweep as whole ``mms-twin sweep --jobs 1`` and ``--jobs 2`` commands,
@@ -95,6 +97,9 @@ def bench(*, seconds: float = 10.0, memory_runs: int = 100, cli: bool = False, c
         load_before = os.getloadavg()[0]
         # warm this process (imports, numba cache, first model build) as a CLI run would have
         _run_task("warm", sweep.runs[0].scenario, str(tmp / "warm"))
+        table_start = time.perf_counter()
+        import mms_twin.io.sweep_report  # noqa: F401  (pyarrow: once per process, not per run)
+        table_import = time.perf_counter() - table_start
         server_running = executor.worker_server_pid() is not None
         walls, rows, cpu, self_cpu = {}, {}, {}, {}
         server_cpu = None
@@ -137,7 +142,8 @@ def bench(*, seconds: float = 10.0, memory_runs: int = 100, cli: bool = False, c
         log(f"  speed-up 2 jobs / 1 job:     {t1 / t2c:.2f}x with the fork server starting, "
             f"{t1 / t2w:.2f}x with it running")
         log(f"  overhead per run beyond the simulation: {(t1 - loop1) / loop1:.1%} of the closed loop "
-            f"(in the worker alone: {(task1 - loop1) / loop1:.1%})")
+            f"(in the worker alone: {(task1 - loop1) / loop1:.1%}); once per sweep process, before: "
+            f"importing pyarrow for results.parquet {table_import:.2f} s")
         if cli:
             c = _cli_walls(tmp, sweep.path, repeats=cli_repeats)
             ratios = sorted(a / b for a, b in zip(c[1], c[2], strict=True))
