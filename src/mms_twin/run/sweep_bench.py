@@ -16,7 +16,8 @@
   The warm-up also imports what ``results.parquet`` needs (pyarrow, ~0.05–0.2 s once per
   process, printed apart), so a cost paid once per sweep is not spread over its 8 runs.
 - **worker memory**: one worker process runs ``--memory-runs`` short runs (0.5 s simulated);
-  its resident memory after runs 1, 10, 50 and the last.
+  its resident memory after runs 1, 10, 50, 100, 200, 400 (those there are) and the last. It
+  rises by a few MB over the first ~100 (the allocators' arenas filling), then stays.
 - with ``--cli``: the same sweep as whole ``mms-twin sweep --jobs 1`` and ``--jobs 2`` commands,
   each a new process, end to end (imports, validation, the runs, ``results.parquet``, the report
   and its plots, drawn in up to ``--jobs`` processes), ``--cli-repeats`` alternating
@@ -161,10 +162,11 @@ def bench(*, seconds: float = 10.0, memory_runs: int = 100, cli: bool = False, c
         results = [result for _, result in executor._local_pool(_run_task, tasks, 1, 0)]  # 1 worker
         assert len({r["worker"] for r in results}) == 1 and all(r["status"] == "ok" for r in results)
         rss = [r["worker_rss_mb"] for r in results]
-        marks = [k for k in (1, 10, 50, len(rss)) if k <= len(rss)]
+        marks = sorted({k for k in (1, 10, 50, 100, 200, 400) if k <= len(rss)} | {len(rss)})
         log(f"  worker memory over {len(rss)} runs of 0.5 s (one worker process): "
             + ", ".join(f"after run {k}: {rss[k - 1]:.0f} MB" for k in marks)
-            + f"; growth from run 10 to {len(rss)}: {rss[-1] - rss[min(9, len(rss) - 1)]:+.1f} MB")
+            + f"; growth from run 10 to {len(rss)}: {rss[-1] - rss[min(9, len(rss) - 1)]:+.1f} MB"
+            + (f", from run 100 to {len(rss)}: {rss[-1] - rss[99]:+.1f} MB" if len(rss) > 100 else ""))
 
 
 def main(argv=None) -> int:
