@@ -22,7 +22,8 @@ SRC = str(Path(forked.__file__).resolve().parents[2])
 
 
 def _python(code: str, tmp_path: Path, env_extra: dict[str, str] | None = None) -> dict:
-    env = {**os.environ, **forked.COORDINATOR_ENV, **(env_extra or {}), "PYTHONPATH": SRC}
+    caps = {k: v for variables in forked.COORDINATOR_ENV.values() for k, v in variables.items()}
+    env = {**os.environ, **caps, **(env_extra or {}), "PYTHONPATH": SRC}
     out = tmp_path / "out.json"
     subprocess.run([sys.executable, "-c", textwrap.dedent(code), str(out)], env=env, check=True,
                    timeout=120)
@@ -172,7 +173,7 @@ def test_a_sweep_with_two_jobs_stays_single_threaded_and_forks_its_plots(tmp_pat
     code = main(["sweep", {str(sweep_file)!r}, "--out", {str(tmp_path / "sweep")!r}, "--jobs", "2", "--quiet"])
     json.dump({{"code": code, "seen": seen}}, open({str(out)!r}, "w"))
     """
-    env = {k: v for k, v in os.environ.items() if k not in forked.COORDINATOR_ENV}
+    env = {k: v for k, v in os.environ.items() if not any(k in v_ for v_ in forked.COORDINATOR_ENV.values())}
     subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env={**env, "PYTHONPATH": SRC},
                    check=True, timeout=300)
     result = json.loads(out.read_text())
@@ -180,3 +181,81 @@ def test_a_sweep_with_two_jobs_stays_single_threaded_and_forks_its_plots(tmp_pat
     assert result["seen"] == [{"alone": True, "groups": 2, "children": 1}]
     assert sorted(p.name for p in (tmp_path / "sweep").glob("*.png")) == sorted(
         f"{m}.png" for m in ("steady_rms_error", "steady_max_abs_error", "bias_impulse", "flank_changes"))
+
+
+def test_the_comparison_plots_are_the_same_files_drawn_in_three_processes(tmp_path):
+    """compare's report: error, reversal and metrics plots, one process against three (forked)."""
+    result = _python("""
+    import json, sys
+    from pathlib import Path
+    import numpy as np
+    from mms_twin.io import report
+    from mms_twin.io.metrics import compute_metrics
+    from mms_twin.io.trace import motor_columns, standard_columns
+    out = Path(sys.argv[1]); tmp = out.parent
+    used = []
+    run = report.run_in_forks
+    report.run_in_forks = lambda groups: used.append(run(groups)) or used[-1]
+    t = np.arange(1500) * 1e-3
+    results = {}
+    for k, name in enumerate(["pid", "proposed"]):
+        tr = {c: np.zeros(t.size) for c in standard_columns([])}
+        tr.update(time=t, reference_velocity=np.cos(2 * np.pi * t), envelope=5e-3 * np.exp(-2 * t) + 1e-3,
+                  error=(k + 1) * 1e-3 * np.sin(7 * t))
+        for i, col in enumerate(motor_columns("motor{i}_torque")):
+            tr[col] = np.sin(2 * np.pi * t + i)
+        for col in motor_columns("z{i}"):
+            tr[col] = 2e-3 * np.sin(2 * np.pi * t)
+        results[name] = (compute_metrics(tr, backlash_half_width=1e-3, steady_start=0.5, control_period=1e-3), tr)
+    files = {}
+    for processes in (1, 3):
+        d = tmp / f"p{processes}"
+        paths = report.write_comparison(d, results, scenario_name="s", backlash_half_width=1e-3,
+                                        command="c", processes=processes)
+        files[processes] = {k: Path(p).read_bytes().hex() for k, p in paths.items() if k.endswith("_plot")}
+    json.dump({"used": used, "equal": files[1] == files[3], "plots": sorted(files[1])}, open(out, "w"))
+    """, tmp_path)
+    assert result["used"] == [0, 2]  # in one process, then two children
+    assert result["equal"] and result["plots"] == ["error_plot", "metrics_plot", "reversal_plot"]
+
+
+def test_a_comparison_with_two_jobs_stays_single_threaded_and_forks_its_plots(tmp_path):
+    """End to end: ``mms-twin compare --jobs 2`` reads the runs' traces and draws its three plots
+    in more than one process (reading a trace starts no pyarrow thread pool)."""
+    scenario = Path(__file__).resolve().parents[1] / "scenarios" / "paper_sine.toml"
+    out = tmp_path / "out.json"
+    code = f"""
+    import json, sys
+    from mms_twin.io import forked
+    seen = []
+    run = forked.run_in_forks
+    def spy(groups):
+        seen.append({{"alone": forked.single_threaded(), "groups": len(groups)}})
+        seen[-1]["children"] = run(groups)
+        return seen[-1]["children"]
+    forked.run_in_forks = spy
+    from mms_twin.cli import main
+    code = main(["compare", {str(scenario)!r}, "--controllers", "pid,proposed", "--duration", "0.05",
+                 "--out", {str(tmp_path / "cmp")!r}, "--jobs", "2", "--quiet"])
+    json.dump({{"code": code, "seen": seen}}, open({str(out)!r}, "w"))
+    """
+    env = {k: v for k, v in os.environ.items() if not any(k in v_ for v_ in forked.COORDINATOR_ENV.values())}
+    subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env={**env, "PYTHONPATH": SRC},
+                   check=True, timeout=300)
+    result = json.loads(out.read_text())
+    assert result["code"] in (0, 1)  # 1: a --check bound of the short run, not the point here
+    assert result["seen"] == [{"alone": True, "groups": 2, "children": 1}]
+    assert sorted(p.name for p in (tmp_path / "cmp").glob("*.png")) == ["error.png", "metrics.png", "reversal.png"]
+
+
+def test_the_coordinator_caps_only_libraries_not_loaded_yet_and_keep_what_the_user_set(monkeypatch):
+    environ = {k: v for k, v in os.environ.items()
+               if not any(k in variables for variables in forked.COORDINATOR_ENV.values())}
+    monkeypatch.setattr(os, "environ", environ)
+    monkeypatch.delitem(sys.modules, "pyarrow", raising=False)  # as if not imported yet
+    forked.prepare_coordinator()
+    assert "OPENBLAS_NUM_THREADS" not in environ  # numpy is loaded here: too late to act
+    assert environ["JE_ARROW_MALLOC_CONF"] == "background_thread:false"
+    environ["JE_ARROW_MALLOC_CONF"] = "narenas:2"
+    forked.prepare_coordinator()
+    assert environ["JE_ARROW_MALLOC_CONF"] == "narenas:2"

@@ -217,18 +217,25 @@ def _start_local_workers(args: argparse.Namespace, *, runs: int | None = None) -
     validates its input."""
     if args.scheduler or min(args.jobs or os.cpu_count() or 1, runs or 2) <= 1:
         return
-    from mms_twin.io.forked import COORDINATOR_ENV
     from mms_twin.run.executor import start_local_workers
 
-    if not {"numpy", "pyarrow"} & sys.modules.keys():
-        # This process only coordinates now: without BLAS or allocator threads of its own it
-        # stays single-threaded, so its report may fork to draw the plots on the idle cores.
-        for key, value in COORDINATOR_ENV.items():
-            os.environ.setdefault(key, value)
     start_local_workers()
 
 
+def _coordinate_only(args: argparse.Namespace) -> None:
+    """When ``--jobs`` may be more than one and no ``--scheduler`` is given, this process will
+    mostly coordinate: cap its own thread pools before numpy and pyarrow load, so it stays
+    single-threaded and its report may fork to draw the plots on the idle cores
+    (mms_twin.io.forked). Call it before anything imports them."""
+    if args.scheduler or (args.jobs or os.cpu_count() or 1) <= 1:
+        return
+    from mms_twin.io.forked import prepare_coordinator
+
+    prepare_coordinator()
+
+
 def _cmd_compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    _coordinate_only(args)
     from mms_twin.control.registry import CONTROLLER_NAMES
     from mms_twin.run.compare import compare
 
@@ -332,6 +339,7 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
     diverged, 4 some raised, 130/143 interrupted (continue with --resume)."""
     if args.jobs is not None and args.jobs < 1:
         return _fail(f"--jobs: must be >= 1, got {args.jobs}")
+    _coordinate_only(args)
     _start_local_workers(args)  # they warm up while this process imports and validates the sweep
     from mms_twin.run.sweep import run_sweep
     from mms_twin.run.sweep_spec import load_sweep

@@ -11,7 +11,7 @@ allocator's, an import lock) that the child would then wait on forever, and Pyth
 about it. So a fork happens only when this process has exactly one thread, counted by the
 kernel (``/proc/self/task``, so BLAS pools and allocator threads count too). ``mms-twin sweep``
 and ``compare`` with ``--jobs`` above 1 only coordinate, and cap their own pools before
-importing numpy or pyarrow (:data:`COORDINATOR_ENV`) so that this holds. Elsewhere (``--jobs
+importing numpy or pyarrow (:func:`prepare_coordinator`) so that this holds. Elsewhere (``--jobs
 1``, a Dask client's threads, not Linux) every group runs here, one after another.
 
 A group whose child fails (an exception, a signal) is done again here, so a plot is never lost
@@ -21,19 +21,29 @@ to a child; its error, if it has one, is then raised here as if nothing had been
 from __future__ import annotations
 
 import os
+import sys
 import threading
 from collections.abc import Callable, Sequence
 
-__all__ = ["COORDINATOR_ENV", "run_in_forks", "single_threaded"]
+__all__ = ["COORDINATOR_ENV", "prepare_coordinator", "run_in_forks", "single_threaded"]
 
 COORDINATOR_ENV = {
-    "OMP_NUM_THREADS": "1",
-    "OPENBLAS_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "JE_ARROW_MALLOC_CONF": "background_thread:false",  # pyarrow's jemalloc: no background thread
+    "numpy": {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+    "pyarrow": {"JE_ARROW_MALLOC_CONF": "background_thread:false"},  # jemalloc's own thread
 }
-"""Variables that keep a coordinating process single-threaded, if set before numpy and pyarrow
-are imported: one-thread BLAS/OpenMP pools and no allocator background thread."""
+"""Per library, the variables that keep a coordinating process single-threaded if they are set
+before it is imported: one-thread BLAS/OpenMP pools, no allocator background thread."""
+
+
+def prepare_coordinator() -> None:
+    """Set :data:`COORDINATOR_ENV` in this process's environment, for each library not imported
+    yet and each variable not set already (the user's settings win). For a process that hands its
+    work to other processes (``--jobs`` above 1): its own linear algebra is small, so one thread
+    per pool costs it nothing, and staying single-threaded lets :func:`run_in_forks` fork."""
+    for module, variables in COORDINATOR_ENV.items():
+        if module not in sys.modules:
+            for key, value in variables.items():
+                os.environ.setdefault(key, value)
 
 
 def single_threaded() -> bool:

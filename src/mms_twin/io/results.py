@@ -203,7 +203,9 @@ def read_trace(path: str | os.PathLike[str]) -> dict[str, npt.NDArray[np.float64
         p = p / TRACE_FILE
     import pyarrow.parquet as pq
 
-    table = pq.read_table(p)
+    # one file, read on this thread: read_table's dataset path starts pyarrow's thread pools,
+    # which would keep a coordinating process from forking its plots (mms_twin.io.forked)
+    table = pq.ParquetFile(p, pre_buffer=False).read(use_threads=False)
     return {name: table.column(name).to_numpy() for name in table.column_names}
 
 
