@@ -150,17 +150,14 @@ def test_the_sweep_report_draws_the_same_files_in_two_processes(tmp_path):
         assert len([n for n in case["names"] if n != "markdown"]) == 3
 
 
-def test_a_sweep_with_two_jobs_stays_single_threaded_and_forks_its_plots(tmp_path):
-    """End to end: the ``mms-twin sweep --jobs 2`` process, which coordinates, has no thread of
-    its own when its report starts, so the plots are drawn in two processes."""
-    sweep_file = tmp_path / "s.toml"
-    scenario = Path(__file__).resolve().parents[1] / "scenarios" / "paper_sine.toml"
-    sweep_file.write_text(f'scenario = "{scenario}"\ncontrollers = ["proposed"]\nseeds = 1\n'
-                          '[set]\nduration = 0.05\n[grid]\n"reference.amplitude" = [0.3, 0.5]\n')
+def _command_with_spy(argv: list[str], tmp_path: Path) -> dict:
+    """``mms-twin ARGV`` in a fresh interpreter without the coordinator caps set from outside;
+    returns its exit code and, per report, whether the process was single-threaded, how many
+    groups of plots it had and how many ran in children."""
     out = tmp_path / "out.json"
     code = f"""
     import json, sys
-    from mms_twin.io import forked  # light: what the sweep imports later binds the spy
+    from mms_twin.io import forked  # light: what the command imports later binds the spy
     seen = []
     run = forked.run_in_forks
     def spy(groups):
@@ -170,13 +167,25 @@ def test_a_sweep_with_two_jobs_stays_single_threaded_and_forks_its_plots(tmp_pat
     forked.run_in_forks = spy
     from mms_twin.cli import main
     assert "numpy" not in sys.modules
-    code = main(["sweep", {str(sweep_file)!r}, "--out", {str(tmp_path / "sweep")!r}, "--jobs", "2", "--quiet"])
-    json.dump({{"code": code, "seen": seen}}, open({str(out)!r}, "w"))
+    json.dump({{"code": main({argv!r}), "seen": seen}}, open({str(out)!r}, "w"))
     """
     env = {k: v for k, v in os.environ.items() if not any(k in v_ for v_ in forked.COORDINATOR_ENV.values())}
     subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env={**env, "PYTHONPATH": SRC},
                    check=True, timeout=300)
-    result = json.loads(out.read_text())
+    return json.loads(out.read_text())
+
+
+SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper_sine.toml"
+
+
+def test_a_sweep_with_two_jobs_stays_single_threaded_and_forks_its_plots(tmp_path):
+    """End to end: the ``mms-twin sweep --jobs 2`` process, which coordinates, has no thread of
+    its own when its report starts, so the plots are drawn in two processes."""
+    sweep_file = tmp_path / "s.toml"
+    sweep_file.write_text(f'scenario = "{SCENARIO}"\ncontrollers = ["proposed"]\nseeds = 1\n'
+                          '[set]\nduration = 0.05\n[grid]\n"reference.amplitude" = [0.3, 0.5]\n')
+    result = _command_with_spy(["sweep", str(sweep_file), "--out", str(tmp_path / "sweep"), "--jobs", "2",
+                                "--quiet"], tmp_path)
     assert result["code"] == 0
     assert result["seen"] == [{"alone": True, "groups": 2, "children": 1}]
     assert sorted(p.name for p in (tmp_path / "sweep").glob("*.png")) == sorted(
@@ -222,27 +231,8 @@ def test_the_comparison_plots_are_the_same_files_drawn_in_three_processes(tmp_pa
 def test_a_comparison_with_two_jobs_stays_single_threaded_and_forks_its_plots(tmp_path):
     """End to end: ``mms-twin compare --jobs 2`` reads the runs' traces and draws its three plots
     in more than one process (reading a trace starts no pyarrow thread pool)."""
-    scenario = Path(__file__).resolve().parents[1] / "scenarios" / "paper_sine.toml"
-    out = tmp_path / "out.json"
-    code = f"""
-    import json, sys
-    from mms_twin.io import forked
-    seen = []
-    run = forked.run_in_forks
-    def spy(groups):
-        seen.append({{"alone": forked.single_threaded(), "groups": len(groups)}})
-        seen[-1]["children"] = run(groups)
-        return seen[-1]["children"]
-    forked.run_in_forks = spy
-    from mms_twin.cli import main
-    code = main(["compare", {str(scenario)!r}, "--controllers", "pid,proposed", "--duration", "0.05",
-                 "--out", {str(tmp_path / "cmp")!r}, "--jobs", "2", "--quiet"])
-    json.dump({{"code": code, "seen": seen}}, open({str(out)!r}, "w"))
-    """
-    env = {k: v for k, v in os.environ.items() if not any(k in v_ for v_ in forked.COORDINATOR_ENV.values())}
-    subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env={**env, "PYTHONPATH": SRC},
-                   check=True, timeout=300)
-    result = json.loads(out.read_text())
+    result = _command_with_spy(["compare", str(SCENARIO), "--controllers", "pid,proposed", "--duration", "0.05",
+                                "--out", str(tmp_path / "cmp"), "--jobs", "2", "--quiet"], tmp_path)
     assert result["code"] in (0, 1)  # 1: a --check bound of the short run, not the point here
     assert result["seen"] == [{"alone": True, "groups": 2, "children": 1}]
     assert sorted(p.name for p in (tmp_path / "cmp").glob("*.png")) == ["error.png", "metrics.png", "reversal.png"]
