@@ -119,8 +119,8 @@ def test_the_sweep_report_draws_the_same_files_in_two_processes(tmp_path):
     from mms_twin.io import sweep_report
     out = Path(sys.argv[1]); tmp = out.parent
     used = []
-    run = sweep_report.run_in_forks
-    sweep_report.run_in_forks = lambda groups: used.append(run(groups)) or used[-1]
+    run = sweep_report.run_split
+    sweep_report.run_split = lambda plots, processes: used.append(run(plots, processes)) or used[-1]
     metrics = ["steady_rms_error", "bias_impulse", "control_energy"]
     def rows(axes):
         out = []
@@ -203,8 +203,8 @@ def test_the_comparison_plots_are_the_same_files_drawn_in_three_processes(tmp_pa
     from mms_twin.io.trace import motor_columns, standard_columns
     out = Path(sys.argv[1]); tmp = out.parent
     used = []
-    run = report.run_in_forks
-    report.run_in_forks = lambda groups: used.append(run(groups)) or used[-1]
+    run = report.run_split
+    report.run_split = lambda plots, processes: used.append(run(plots, processes)) or used[-1]
     t = np.arange(1500) * 1e-3
     results = {}
     for k, name in enumerate(["pid", "proposed"]):

@@ -20,12 +20,13 @@ to a child; its error, if it has one, is then raised here as if nothing had been
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 import threading
 from collections.abc import Callable, Sequence
 
-__all__ = ["COORDINATOR_ENV", "prepare_coordinator", "run_in_forks", "single_threaded"]
+__all__ = ["COORDINATOR_ENV", "prepare_coordinator", "run_in_forks", "run_split", "single_threaded"]
 
 COORDINATOR_ENV = {
     "numpy": {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
@@ -96,3 +97,16 @@ def run_in_forks(groups: Sequence[Callable[[], object]]) -> int:
     for group in failed:
         group()
     return len(children) - len(failed)
+
+
+def run_split(tasks: Sequence[Callable[[], object]], processes: int) -> int:
+    """Call every task, split round-robin into up to ``processes`` groups that
+    :func:`run_in_forks` runs at once (one group, in order here, for ``processes`` <= 1); returns
+    how many groups ran in children."""
+    groups = max(1, min(processes, len(tasks)))
+    return run_in_forks([functools.partial(_call_all, tasks[k::groups]) for k in range(groups)])
+
+
+def _call_all(tasks: Sequence[Callable[[], object]]) -> None:
+    for task in tasks:
+        task()

@@ -24,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from mms_twin.interface import N_MOTORS
-from mms_twin.io.forked import run_in_forks
+from mms_twin.io.forked import run_split
 from mms_twin.io.metrics import reversal_indices
 from mms_twin.io.results import atomic_path, write_json
 from mms_twin.io.trace import motor_columns
@@ -201,7 +201,7 @@ def write_comparison(
         How each controller's run ended (see :func:`markdown_table`); default all completed.
     processes : int, optional
         Draw the three plots in up to this many processes at once (forked copies of this one
-        where that is safe, :func:`mms_twin.io.forked.run_in_forks`); the files are the same.
+        where that is safe, :func:`mms_twin.io.forked.run_split`); the files are the same.
 
     Returns
     -------
@@ -235,8 +235,7 @@ def write_comparison(
         lambda: _save(_reversal_figure(traces, scenario_name, backlash_half_width), paths["reversal_plot"]),
         lambda: _save(_metrics_figure(metrics, scenario_name, spread), paths["metrics_plot"]),
     ]
-    groups = max(1, min(processes, len(plots)))
-    run_in_forks([lambda k=k: [plot() for plot in plots[k::groups]] for k in range(groups)])
+    run_split(plots, processes)
     return paths
 
 

@@ -28,7 +28,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from mms_twin.io.forked import run_in_forks
+from mms_twin.io.forked import run_split
 from mms_twin.io.report import TABLE_COLUMNS
 from mms_twin.io.results import atomic_path
 
@@ -227,7 +227,7 @@ def write_sweep_report(out_dir: str | os.PathLike[str], rows: Sequence[Mapping[s
     """Write ``comparison.md`` and the plots of a sweep into ``out_dir``; returns name -> path.
 
     With ``processes`` above 1 the plots are split into that many groups drawn at once, in
-    forked copies of this process where that is safe (:func:`mms_twin.io.forked.run_in_forks`);
+    forked copies of this process where that is safe (:func:`mms_twin.io.forked.run_split`);
     the files are the same either way.
     """
     out = Path(out_dir)
@@ -248,14 +248,8 @@ def write_sweep_report(out_dir: str | os.PathLike[str], rows: Sequence[Mapping[s
             paths[f"{metric}_heatmap"] = out / f"{metric}_heatmap.png"
             plots.append(functools.partial(_heatmap_figure, paths[f"{metric}_heatmap"], rows, axes=axes,
                                            controllers=controllers, metric=metric, title=title))
-    groups = max(1, min(processes, len(plots)))
-    run_in_forks([functools.partial(_draw_all, plots[k::groups]) for k in range(groups)])
+    run_split(plots, processes)
     return paths
-
-
-def _draw_all(plots: Sequence[Callable[[], Path]]) -> None:
-    for plot in plots:
-        plot()
 
 
 def _line_figure(path: Path, rows: Sequence[Mapping[str, Any]], *, axis: str, controllers: Sequence[str],

@@ -247,9 +247,10 @@ def run_sweep(
     todo = {rid: (rid, spec.scenario, str(out / "runs" / rid))
             for rid, spec in specs_by_id.items() if rid not in results}
     reused = len(results)
+    requested = jobs or os.cpu_count() or 1
+    jobs = min(requested, max(len(todo), 1))
     # the report's plots may use as many processes as the runs could (mms_twin.io.forked)
-    report_processes = 1 if scheduler else jobs or os.cpu_count() or 1
-    jobs = min(jobs or os.cpu_count() or 1, max(len(todo), 1))
+    report_processes = 1 if scheduler else requested
     if not quiet:
         log(f"{sweep.name}: {len(sweep.points)} points x {len(sweep.controllers)} controllers x "
             f"{len(sweep.seeds)} seeds = {len(sweep.runs)} runs; {reused} already done, "
