@@ -612,10 +612,19 @@ def test_an_unreachable_viewer_is_given_up_at_start_and_the_file_still_written(t
 # --- the soak, short form ---------------------------------------------------------------------------
 
 
-def test_soak_short_form_memory_flat_weights_bounded_no_sample_lost():
-    from mms_twin.run.soak import soak
+def test_soak_short_form_memory_flat_weights_bounded_no_sample_lost(tmp_path):
+    """In a process of its own: the claim is about the loop, and inside the test process the RSS
+    also moves with whatever earlier tests left running (Rerun's threads, pools), which put a
+    1 MiB limit within noise of a ~500 MiB process."""
+    import pickle
 
-    report = soak(seconds=8.0, scenario_path=ROOT / "scenarios" / "paper_sine.toml")
+    out = tmp_path / "report.pickle"
+    code = ("import pickle, sys; from mms_twin.run.soak import soak; "
+            f"report = soak(seconds=8.0, scenario_path={str(ROOT / 'scenarios' / 'paper_sine.toml')!r}); "
+            f"pickle.dump(report, open({str(out)!r}, 'wb'))")
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src"), "RERUN_ANALYTICS": "0"}
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
+    report = pickle.loads(out.read_bytes())
     assert report.ticks == report.expected_ticks == 8000
     assert report.grid_ok and report.finite_ok
     assert report.rss_growth_limit <= 1024 * 1024
