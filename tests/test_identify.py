@@ -126,13 +126,26 @@ def test_report_round_trips_through_json(tmp_path, report) -> None:
         load_identified(tmp_path / "missing.json")
 
 
+# The committed file is current to 1e-6 under the MuJoCo it was identified with (the lock's).
+# Another MuJoCo release may move the contact solve a little (4.1.0 -> 4.2.0: mesh stiffness
+# and damping 0.13-0.16 %, the rest < 0.03 %); the design model must stay within 1 % of the
+# twin it describes, or the file must be identified again on that release.
+OTHER_MUJOCO_REL = 1e-2
+
+
 def test_committed_identification_is_current(report: IdentificationReport) -> None:
+    import mujoco
+
     committed = load_identified(DEFAULT_IDENTIFIED_PATH)
     assert committed.geometry_spec() == GearTrainSpec()
+    same = committed.mujoco_version == mujoco.__version__
+    rel = 1e-6 if same else OTHER_MUJOCO_REL
     fresh = dataclasses.asdict(report.lumped)
     for name, value in dataclasses.asdict(committed.lumped).items():
-        assert value == pytest.approx(fresh[name], rel=1e-6), (
-            f"src/mms_twin/data/mms4.identified.json is stale in {name}: run `mms-twin model identify --write`"
+        assert value == pytest.approx(fresh[name], rel=rel), (
+            f"src/mms_twin/data/mms4.identified.json is stale in {name}"
+            + ("" if same else f" (identified with MuJoCo {committed.mujoco_version}, running {mujoco.__version__})")
+            + ": run `mms-twin model identify --write`"
         )
 
 
