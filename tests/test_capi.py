@@ -95,7 +95,7 @@ def test_compiled_period_gives_the_bits_of_the_python_path(jacobian: str) -> Non
     assert np.any(ncon == 0) or np.any(np.all(mesh == 0.0, axis=1))
 
 
-@pytest.mark.parametrize("field", ["ncon", "qvel", "contact_size", "contact_dist", "efc_force"])
+@pytest.mark.parametrize("field", ["ncon", "maxuse_arena", "qvel", "contact_size", "contact_dist", "efc_force"])
 def test_a_wrong_layout_is_rejected_and_the_twin_falls_back(field: str, monkeypatch) -> None:
     api = _capi.capi()
     assert isinstance(api, _capi.CApi)

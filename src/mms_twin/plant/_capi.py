@@ -212,13 +212,15 @@ def struct_layout(name: str) -> dict[str, int]:
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class MjLayout:
-    """Byte offsets in ``mjData`` (``ncon``, ``nefc``: int; ``warning_number``: the int
+    """Byte offsets in ``mjData`` (``ncon``, ``nefc``: int; ``maxuse_arena``: size_t;
+    ``warning_number``: the int
     ``warning[0].number``, the next counters ``warning_size`` = sizeof(mjWarningStat) apart; the
     rest pointers) and in ``mjContact`` (``contact_dist``: mjtNum, ``contact_geom``: int[2]),
     and ``contact_size`` = sizeof(mjContact)."""
 
     ncon: int
     nefc: int
+    maxuse_arena: int
     qpos: int
     qvel: int
     ctrl: int
@@ -334,6 +336,9 @@ def verify(api: CApi, model: mujoco.MjModel, data: mujoco.MjData) -> str | None:
             got = _read_int(addr + getattr(lay, name))
             if got != getattr(d, name):
                 return f"mjData.{name} at offset {getattr(lay, name)}: {got} != {getattr(d, name)}"
+        got = ctypes.c_size_t.from_address(addr + lay.maxuse_arena).value
+        if got != d.maxuse_arena:
+            return f"mjData.maxuse_arena at offset {lay.maxuse_arena}: {got} != {d.maxuse_arena}"
         if d.ncon:
             contact = _read_pointer(addr + lay.contact)
             dist, geom = d.contact.dist, d.contact.geom

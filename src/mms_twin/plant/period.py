@@ -54,7 +54,9 @@ MOTOR_DOF = MOTOR_QPOS + N_MOTORS  # N_MOTORS dof addresses
 FRICTION_DOFS = MOTOR_DOF + N_MOTORS  # N_FRICTION dof addresses
 WARNINGS0 = FRICTION_DOFS + N_FRICTION  # MAX_WARNINGS counts a new warning is counted against
 CONTACT_ROWS = WARNINGS0 + MAX_WARNINGS  # the 3 mjtConstraint codes of contact rows
-CONFIG_LENGTH = CONTACT_ROWS + 3
+MAXUSE_ARENA = CONTACT_ROWS + 3  # mjData offset of maxuse_arena (size_t)
+ARENA_GUARD = MAXUSE_ARENA + 1  # bytes of arena use that send the run back to the bindings
+CONFIG_LENGTH = ARENA_GUARD + 1
 
 # Slots of the float64 work array: numbers, held forces and states the period reads and writes.
 LIMIT, DT, GEAR_RATIO, PENETRATION_LIMIT, DEEPEST, BAD = range(6)
@@ -87,7 +89,15 @@ def period_config(api: CApi, *, model_address: int, data_address: int, n_substep
     config[ROWNNZ], config[ROWADR], config[COLIND] = lay.efc_J_rownnz, lay.efc_J_rowadr, lay.efc_J_colind
     config[QPOS], config[QVEL], config[CTRL], config[QFRC] = lay.qpos, lay.qvel, lay.ctrl, lay.qfrc_applied
     config[WARNING], config[WARNING_STRIDE] = lay.warning_number, lay.warning_size
+    config[MAXUSE_ARENA] = lay.maxuse_arena
     return config
+
+
+@njit(cache=True)
+def arena_passed(config: npt.NDArray[np.int64]) -> bool:
+    """Whether MuJoCo's arena use (``maxuse_arena``) is beyond ``config[ARENA_GUARD]`` bytes:
+    the compiled path must hand the run back to the bindings (plant/twin.py ``ARENA_GUARD``)."""
+    return load_ptr(config[DATA] + config[MAXUSE_ARENA]) > config[ARENA_GUARD]
 
 
 # ------------------------------------------------------------------ the period
