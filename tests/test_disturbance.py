@@ -98,3 +98,37 @@ def test_spec_validation_names_field_rule_and_value():
         DisturbanceSpec(load_constant=float("nan"))
     with pytest.raises(pydantic.ValidationError, match="load_freq"):
         pydantic.TypeAdapter(DisturbanceSpec).validate_python({"load_freq": 1.0})
+
+
+@pytest.mark.parametrize("spec", [
+    DisturbanceSpec(),
+    DisturbanceSpec(load_constant=0.1, motor_constant=-0.02),
+    DisturbanceSpec(load_constant=0.05, load_amplitude=0.3, load_frequency=1.0),  # evaluated in the block
+    DisturbanceSpec(load_amplitude=0.3, load_frequency=1.0, motor_amplitude=0.01, motor_frequency=3.0),
+    DisturbanceSpec(load_amplitude=0.3, load_frequency=1.0, noise_std=0.05, noise_bandwidth=20.0),
+])
+def test_a_block_gives_the_bits_and_draws_of_one_call_per_period(spec):
+    """What the compiled loop draws before a block of periods (run/fused.py) is what the
+    periods would have drawn one by one, and the disturbance goes on from the same place."""
+    one = Disturbance(spec)
+    one.reset(np.random.default_rng(3))
+    block = Disturbance(spec)
+    block.reset(np.random.default_rng(3))
+    times = [k * PERIOD for k in range(250)]
+    singles = [one.torques(t) for t in times]
+    load, motor = block.block(times)
+    assert np.array_equal(load, [s[0] for s in singles])
+    assert np.array_equal(motor, np.array([s[1] for s in singles]))
+    after_one, after_block = one.torques(0.25), block.torques(0.25)
+    assert after_one[0] == after_block[0] and np.array_equal(after_one[1], after_block[1])
+
+
+def test_a_snapshot_puts_the_disturbance_and_its_generator_back():
+    d = Disturbance(DisturbanceSpec(load_amplitude=0.3, load_frequency=1.0, noise_std=0.05))
+    d.reset(np.random.default_rng(5))
+    d.block([0.0, 0.001])
+    saved = d.snapshot()
+    first = d.block([0.002, 0.003])
+    d.restore(saved)
+    again = d.block([0.002, 0.003])
+    assert np.array_equal(first[0], again[0]) and first[0][0] != first[0][1]

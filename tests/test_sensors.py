@@ -123,3 +123,25 @@ def test_spec_validation_names_field_rule_and_value():
         Encoders(SensorSpec(), 0.0)
     with pytest.raises(pydantic.ValidationError, match="motor_counts"):
         pydantic.TypeAdapter(SensorSpec).validate_python({"motor_counts": 10})
+
+
+@pytest.mark.parametrize("motor_std, load_std", [(2e-5, 3e-6), (2e-5, 0.0), (0.0, 3e-6), (0.0, 0.0)])
+def test_noise_for_a_block_of_readings_is_drawn_as_reading_by_reading(motor_std, load_std):
+    """The compiled loop draws a block's encoder noise at once (run/fused.py): the same values
+    as one draw_noise per reading, and the generator left where those would leave it."""
+    spec = SensorSpec(motor_noise_std=motor_std, load_noise_std=load_std)
+    one, block = Encoders(spec, 1e-3), Encoders(spec, 1e-3)
+    for enc in (one, block):
+        enc.reset(np.random.default_rng(11), time=0.0, motor_angles=np.zeros(4), load_angle=0.0)
+    singles = np.zeros((40, 5))
+    for row in singles:
+        one.draw_noise(row)
+    drawn = np.zeros((40, 5))
+    block.draw_noise_block(drawn)
+    assert np.array_equal(drawn, singles)
+    assert (np.count_nonzero(drawn[:, :4]) > 0) == (motor_std > 0) and (np.count_nonzero(drawn[:, 4]) > 0) == (load_std > 0)
+    saved = block.snapshot()
+    later = block._rng.standard_normal(2)
+    block.restore(saved)
+    assert np.array_equal(block._rng.standard_normal(2), later)
+    assert np.array_equal(one._rng.standard_normal(2), later)

@@ -120,3 +120,15 @@ def test_as_dict_slice_and_unknown_column():
     np.testing.assert_array_equal(buf.as_dict(3, 99)["k"], [3.0, 4.0])
     with pytest.raises(KeyError, match="trace has no column 'nope'"):
         buf.column("nope")
+
+
+def test_reserved_rows_count_only_once_committed_and_the_buffer_grows_for_them():
+    buf = TraceBuffer(("time", "x"), capacity=2)
+    buf.append(np.array([0.0, 1.0]))
+    rows = buf.reserve(5)  # past the capacity: grows first
+    assert rows.shape == (5, 2) and len(buf) == 1 and buf.capacity >= 6
+    rows[:3] = [[0.001, 2.0], [0.002, 3.0], [0.003, 4.0]]
+    buf.commit(3)
+    assert len(buf) == 4 and buf.column("x").tolist() == [1.0, 2.0, 3.0, 4.0]
+    with pytest.raises(ValueError, match="trace.commit"):
+        buf.commit(buf.capacity)

@@ -681,6 +681,22 @@ class DynamicSurfaceController:
         )
 
 
+    @property
+    def compiled_tick(self) -> tuple | None:
+        """The arguments of :func:`_dsc_tick` after (time, y_d, ẏ_d) and before ``out``, for a
+        caller that runs the tick inside its own compiled loop (run/fused.py), or None when
+        this controller's tick is not compiled; such a caller calls :meth:`sync_compiled_state`
+        when it hands control back."""
+        return self._fused
+
+    def sync_compiled_state(self) -> None:
+        """The Python mirrors of the compiled tick's state (WESN ‖Ŵ‖ and F̂, T*_f) from its
+        arrays, as after :meth:`step`."""
+        for net, cfg in zip((self.wesn_load, self.wesn_motor), self._wesn_cfg, strict=True):
+            if cfg[0]:
+                net._norm, net._output = float(cfg[5]), float(cfg[6])
+        self._demand_lp = float(self._lp[1])
+
     def _fused_step(self, measurement: Measurement, reference: Reference) -> ControlOutput:
         """:meth:`step` as one compiled call (CHD filters; module notes)."""
         out = np.empty(8 + _N_SIGNALS)
@@ -689,11 +705,8 @@ class DynamicSurfaceController:
             float(measurement.load_velocity), float(measurement.time), float(reference.angle),
             float(reference.velocity), *self._fused, out,
         )  # fmt: skip
-        for net, cfg in zip((self.wesn_load, self.wesn_motor), self._wesn_cfg, strict=True):
-            if cfg[0]:
-                net._norm, net._output = float(cfg[5]), float(cfg[6])
+        self.sync_compiled_state()
         values = out.tolist()
-        self._demand_lp = float(self._lp[1])
         return ControlOutput(
             motor_torque=out[:N_MOTORS],
             bias_torque=out[N_MOTORS:2 * N_MOTORS],

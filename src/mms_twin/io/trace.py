@@ -295,6 +295,20 @@ class TraceBuffer:
         self._n = n + 1
         return self._data[n]
 
+    def reserve(self, n: int) -> npt.NDArray[np.float64]:
+        """The next ``n`` rows as a writable view, shape ``(n, n_columns)``, for a writer that
+        fills many rows in one call (the compiled loop, run/fused.py); none counts as written
+        until :meth:`commit`."""
+        while self._n + n > self._data.shape[0]:
+            self._grow()
+        return self._data[self._n:self._n + n]
+
+    def commit(self, n: int) -> None:
+        """Count the first ``n`` rows of the last :meth:`reserve` as written."""
+        if not 0 <= self._n + n <= self._data.shape[0]:
+            raise ValueError(f"trace.commit: {n} rows past the {self._data.shape[0] - self._n} reserved")
+        self._n += n
+
     def _grow(self) -> None:
         grown = np.full((2 * self._data.shape[0], self._data.shape[1]), np.nan)
         grown[: self._n] = self._data[: self._n]

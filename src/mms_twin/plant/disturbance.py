@@ -143,3 +143,36 @@ class Disturbance:
         else:
             motor = np.full(N_MOTORS, spec.motor_constant)
         return load, motor
+
+    def block(self, times: list[float]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """:meth:`torques` at each of ``times`` in turn: ``(load (n,), motor (n, 4))``, the same
+        bits and the same generator draws as n calls. Without the filtered noise or a motor
+        sine (the terms that draw or call ``np.sin`` per period) the load term is evaluated here
+        as :meth:`torques` evaluates it, one float expression per time; otherwise by n calls."""
+        n = len(times)
+        spec = self.spec
+        if spec.noise_std > 0.0 or spec.motor_amplitude or self._rng is None:
+            load, motor = np.empty(n), np.empty((n, N_MOTORS))
+            for j, t in enumerate(times):
+                load[j], motor[j] = self.torques(t)
+            return load, motor
+        base = spec.load_constant + self._noise
+        if spec.load_amplitude:
+            amplitude, omega, phase, sin = spec.load_amplitude, self._omega_load, self._phase_load, math.sin
+            load = np.array([base + amplitude * sin(omega * t + phase) for t in times])
+        else:
+            load = np.full(n, base)
+        if n:
+            self._last_time = times[-1]
+        return load, np.full((n, N_MOTORS), spec.motor_constant)
+
+    def snapshot(self) -> tuple:
+        """The state :meth:`restore` puts back: generator, filtered noise, last time."""
+        rng = self._rng
+        return (None if rng is None else rng.bit_generator.state, self._noise, self._last_time)
+
+    def restore(self, state: tuple) -> None:
+        """Back to a :meth:`snapshot` of this disturbance (same generator)."""
+        bits, self._noise, self._last_time = state
+        if bits is not None and self._rng is not None:
+            self._rng.bit_generator.state = bits

@@ -193,6 +193,32 @@ class Encoders:
         if self._l_std > 0.0:
             out[N_MOTORS] = self._l_std * float(rng.standard_normal())
 
+    def draw_noise_block(self, out: npt.NDArray[np.float64]) -> None:
+        """:meth:`draw_noise` for ``len(out)`` readings in turn, into the rows of ``out``
+        (shape (n, 5)): the same draws in the same order (a generator's standard normals are
+        drawn one at a time whatever the size asked for), the same products."""
+        rng = self._rng
+        if rng is None:
+            raise RuntimeError("Encoders.reset(rng, ...) must be called before read()")
+        n = len(out)
+        if self._m_std > 0.0 and self._l_std > 0.0:
+            draws = rng.standard_normal((n, N_MOTORS + 1))
+            out[:, :N_MOTORS] = self._m_std * draws[:, :N_MOTORS]
+            out[:, N_MOTORS] = self._l_std * draws[:, N_MOTORS]
+        elif self._m_std > 0.0:
+            out[:, :N_MOTORS] = self._m_std * rng.standard_normal((n, N_MOTORS))
+        elif self._l_std > 0.0:
+            out[:, N_MOTORS] = self._l_std * rng.standard_normal(n)
+
+    def snapshot(self) -> dict | None:
+        """The generator's state, for :meth:`restore`."""
+        return None if self._rng is None else self._rng.bit_generator.state
+
+    def restore(self, state: dict | None) -> None:
+        """The generator back to a :meth:`snapshot`."""
+        if state is not None and self._rng is not None:
+            self._rng.bit_generator.state = state
+
     @property
     def noisy(self) -> tuple[bool, bool]:
         """Whether the motor and the load readings get noise."""

@@ -39,6 +39,7 @@ penetration beyond ``penetration_limit``); a failure raises
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -213,6 +214,19 @@ def _read_state(
     return load_angle, qvel[load_dof]
 
 
+class PeriodBlock(NamedTuple):
+    """What :meth:`TwinPlant.period_block` hands a caller running many compiled periods at once:
+    the period's ``config``/``work`` arrays (plant/period.py), geom → pinion index (-1 for
+    none), the index k of the next period (it starts at t_k = k·T) and the penetration of the
+    last one, m."""
+
+    config: npt.NDArray[np.int64]
+    work: npt.NDArray[np.float64]
+    geom_pinion: npt.NDArray[np.intp]
+    next_period: int
+    penetration: float
+
+
 class TwinPlant:
     """The MuJoCo gear-train twin (implements :class:`mms_twin.plant.base.Plant`).
 
@@ -315,6 +329,7 @@ class TwinPlant:
         self._penetration = 0.0
         self._warnings0: list[int] = self._warning_count.tolist()
         self._reset_done = False
+        self._drawn: tuple | None = None  # draw_periods' count and generator states
         self._init_compiled_period(compiled_period)
         self._warm_up()
 
@@ -371,6 +386,7 @@ class TwinPlant:
         self._encoders_noisy = motor_noise or load_noise
         self._period_config, self._period_work, self._period = config, work, P
         self._arena_guard = ARENA_GUARD * m.narena
+        config[P.ARENA_GUARD] = math.floor(self._arena_guard)  # maxuse > x <=> maxuse > floor(x)
         self._set_warnings0()
 
     def _leave_compiled_period(self) -> None:
@@ -602,17 +618,7 @@ class TwinPlant:
         status, deepest, load_reading, load_velocity = period.run_period(
             self._period_config, work, motor_torque, reading
         )
-        if status == period.BAD_COMMAND:
-            bad = MOTOR_NAMES[int(work[period.BAD])]
-            t = self.time
-            raise PlantDivergedError(
-                f"non-finite torque command for {bad} at t = {t:.6g} s", time=t, where=f"{bad} command"
-            )
-        self._period_index += 1
-        self._penetration = deepest
-        if status:
-            self._check(deepest)  # raises with the message of the Python path
-            raise RuntimeError(f"compiled period status {status}, but the divergence check passed")
+        self._after_compiled_period(status, deepest)
         if self._data.maxuse_arena > self._arena_guard:
             self._leave_compiled_period()
         return Measurement(
@@ -622,6 +628,73 @@ class TwinPlant:
             load_angle=load_reading,
             load_velocity=load_velocity,
         )
+
+    def _after_compiled_period(self, status: int, deepest: float) -> None:
+        """The bookkeeping of one compiled period that returned ``status`` (plant/period.py),
+        and the :class:`PlantDivergedError` of the Python path if it failed."""
+        period = self._period
+        if status == period.BAD_COMMAND:
+            bad = MOTOR_NAMES[int(self._period_work[period.BAD])]
+            t = self.time
+            raise PlantDivergedError(
+                f"non-finite torque command for {bad} at t = {t:.6g} s", time=t, where=f"{bad} command"
+            )
+        self._period_index += 1
+        self._penetration = deepest
+        if status:
+            self._check(deepest)  # raises with the message of the Python path
+            raise RuntimeError(f"compiled period status {status}, but the divergence check passed")
+
+    # ------------------------------------------------------------------ periods in blocks
+    def period_block(self) -> PeriodBlock | None:
+        """The compiled period's arrays for a caller that runs many periods in one compiled
+        call (run/fused.py), or None when :attr:`compiled_period` is off. The caller draws each
+        block's forces and noise with :meth:`draw_periods` and hands back what happened with
+        :meth:`end_periods`; between the two it owns the model's data."""
+        if self._period_config is None:
+            return None
+        return PeriodBlock(self._period_config, self._period_work, self._geom_pinion,
+                           self._period_index, self._penetration)
+
+    def draw_periods(self, n: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """The next ``n`` periods' held forces and encoder noise, shape (n, 5) each (motors,
+        then the load; N·m and rad), drawn as :meth:`step` draws them one period at a time
+        with no extra load torque: the disturbance at t_k = k·T from its generator, the noise
+        from the sensors' (zeros where a σ is 0). The generators' states before the draw are
+        kept, so :meth:`end_periods` can give back the draws of periods that did not run."""
+        start = self._period_index
+        times = [(start + j) * self.control_period for j in range(n)]
+        self._drawn = (n, self._disturbance.snapshot(), self._encoders.snapshot())
+        drive = np.empty((n, N_MOTORS + 1))
+        load, motor = self._disturbance.block(times)
+        drive[:, :N_MOTORS] = motor
+        drive[:, N_MOTORS] = load + 0.0  # + extra_load_torque (float 0.0), as step adds it
+        noise = np.zeros((n, N_MOTORS + 1))
+        if self._encoders_noisy:
+            self._encoders.draw_noise_block(noise)
+        return drive, noise
+
+    def end_periods(self, done: int, status: int, deepest: float) -> None:
+        """After a compiled block: ``done`` periods ran and the last one returned ``status``
+        (:data:`~mms_twin.plant.period.OK` if all ran; else the period after the ``done``
+        ones failed, with ``deepest`` its penetration, m). Advances the period count, raises
+        the :class:`PlantDivergedError` :meth:`step` would have raised, and leaves the compiled
+        period when MuJoCo's arena is filling. If fewer periods ran than were drawn, the
+        generators are put back where :meth:`step` would have left them."""
+        drawn, disturbance_state, encoder_state = self._drawn
+        self._drawn = None
+        if done < drawn and status == self._period.OK:
+            self._disturbance.restore(disturbance_state)
+            self._encoders.restore(encoder_state)
+            self.draw_periods(done)
+            self._drawn = None
+        if done:  # work[DEEPEST]: the last period that stepped (a bad command steps nothing)
+            self._period_index += done
+            self._penetration = float(self._period_work[self._period.DEEPEST])
+        if status:
+            self._after_compiled_period(status, deepest)
+        if self._data.maxuse_arena > self._arena_guard:
+            self._leave_compiled_period()
 
     def _adaptive_substeps(self) -> float:
         """The period's substeps with ``adaptive_substeps``: each pair of them one long step
