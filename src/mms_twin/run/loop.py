@@ -81,6 +81,7 @@ def run_loop(
     faults: FaultSchedule | None = None,
     on_chunk: Callable[[TraceBuffer, int, int], None] | None = None,
     chunk_ticks: int = 1000,
+    compiled: bool = True,
 ) -> LoopResult:
     """Run the closed loop for ``len(signals.time)`` ticks.
 
@@ -97,6 +98,9 @@ def run_loop(
     on_chunk
         Called as ``on_chunk(trace, start, stop)`` after every ``chunk_ticks`` ticks and at the
         end, with the rows [start, stop) new since the last call (progress, live streaming).
+    compiled
+        Run blocks of ticks as one compiled call where the pair allows it (run/fused.py; the
+        same trace bit for bit); False keeps every tick on the protocol path.
 
     Returns
     -------
@@ -133,11 +137,32 @@ def run_loop(
     controller.reset()
     measurement = plant.reset(rng)
     state = plant_state()
+    # Where the plant and the controller are both compiled and no fault acts, blocks of ticks
+    # run as one compiled call with the same bits (run/fused.py); tick 0 always runs here, so
+    # the protocol path (and a wrapped step, the start-up probe's) sees the first tick.
+    fused = None
+    if compiled and not has_faults and getattr(plant, "period_block", None) is not None:
+        from mms_twin.run.fused import BLOCK_TICKS, FusedTicks, fused_ticks  # the twin's kernels
+
+        made = fused_ticks(plant, controller, trace, at, signals, faults=has_faults)
+        fused = made if isinstance(made, FusedTicks) else None
     termination, message, last_chunk = Termination.COMPLETED, "", 0
     interrupt: KeyboardInterrupt | None = None
     k = 0
     try:
-        for k in range(n_ticks):
+        while k < n_ticks:
+            if fused is not None and k:
+                stop = min(n_ticks, k + BLOCK_TICKS, last_chunk + chunk_ticks if on_chunk else n_ticks)
+                try:
+                    measurement = fused.run(k, stop, measurement)
+                finally:
+                    k = len(trace)
+                if not fused.active:  # the plant left its compiled period: on in Python
+                    fused, state = None, plant_state()
+                if on_chunk is not None and k - last_chunk >= chunk_ticks:
+                    on_chunk(trace, last_chunk, k)
+                    last_chunk = k
+                continue
             t = times[k]
             reference = Reference(ref_angle[k], ref_velocity[k], ref_acceleration[k])
             sensed = faults.sense(measurement) if has_faults else measurement
@@ -173,17 +198,18 @@ def run_loop(
             else:
                 row[s_signals] = [sig[name] for name in signal_names]
             state = after
+            k += 1
 
-            if on_chunk is not None and k + 1 - last_chunk >= chunk_ticks:
-                on_chunk(trace, last_chunk, k + 1)
-                last_chunk = k + 1
+            if on_chunk is not None and k - last_chunk >= chunk_ticks:
+                on_chunk(trace, last_chunk, k)
+                last_chunk = k
     except PlantDivergedError as err:
         termination = Termination.DIVERGED
         message = f"simulation diverged at t = {err.time:.4f} s in {err.where}: {err}"
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM as mms_twin.exit_codes.Terminated
         termination, interrupt = Termination.INTERRUPTED, exc
         by = getattr(exc, "signal_name", "SIGINT")
-        message = f"interrupted at t = {signals.time[k]:.4f} s ({by})" if n_ticks else f"interrupted ({by})"
+        message = f"interrupted at t = {signals.time[min(k, n_ticks - 1)]:.4f} s ({by})" if n_ticks else f"interrupted ({by})"
     if on_chunk is not None and len(trace) > last_chunk:
         on_chunk(trace, last_chunk, len(trace))
     return LoopResult(termination, message, len(trace), trace, interrupt)
