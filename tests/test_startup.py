@@ -117,13 +117,19 @@ def test_a_file_recording_is_made_after_the_loop_from_every_row_and_a_live_one_b
 def test_the_probe_writes_once_and_leaves_the_plant_and_the_trace_unchanged(tmp_path, monkeypatch):
     from mms_twin.run.build import make_plant
     from mms_twin.run.runner import execute
+    from mms_twin.run import fused
     from mms_twin.run.scenario import load_scenario
 
-    scenario = load_scenario(_scenario(tmp_path, duration=0.05, recording=False))
+    blocks = []
+    run_blocks = fused.FusedTicks.run
+    monkeypatch.setattr(fused.FusedTicks, "run", lambda self, *a: blocks.append(a[0]) or run_blocks(self, *a))
+    scenario = load_scenario(_scenario(tmp_path, duration=0.05, plant="twin", recording=False))
     plain = execute(scenario, quiet=True).trace
     record = tmp_path / "first_tick.json"
     monkeypatch.setenv(FIRST_TICK_ENV, str(record))
+    plain_blocks, blocks[:] = list(blocks), []
     probed = execute(scenario, quiet=True).trace
+    assert blocks == plain_blocks == [1], "probed or not, the run takes the compiled blocks from tick 1"
     first = json.loads(record.read_text())
     assert set(first) == {"monotonic", "process_time", "modules"}
     assert set(first["modules"]) <= set(WATCHED_MODULES) and "numpy" in first["modules"]
@@ -179,9 +185,10 @@ from mms_twin.run.runner import execute
 from mms_twin.run.scenario import load_scenario
 from mms_twin.plant import twin, sensors, friction, period
 from mms_twin.control import bias_torque, chd, dsc, wesn
+from mms_twin.run import fused
 execute(load_scenario(sys.argv[1]), quiet=True)
 stats = {}
-for module in (twin, sensors, friction, period, bias_torque, chd, dsc, wesn):
+for module in (twin, sensors, friction, period, bias_torque, chd, dsc, wesn, fused):
     for name, k in vars(module).items():
         d = getattr(k, "_dispatcher", k)  # a kernel never called is still deferred
         if hasattr(d, "stats") and hasattr(d, "py_func"):
@@ -207,7 +214,8 @@ def test_a_second_run_loads_every_kernel_from_the_cache(tmp_path):
     cold, warm = runs
     # Called from Python per tick (the twin's compiled period: tests/test_capi.py checks that
     # it is the path taken on this MuJoCo).
-    entry = ("period.run_period", "period.read_state", "dsc._dsc_tick")
+    # The loop's compiled blocks (run/fused.py) from tick 1.
+    entry = ("period.run_period", "period.read_state", "dsc._dsc_tick", "fused.run_ticks")
     assert all(cold[k][1] > 0 for k in entry if k in cold) and all(k in cold for k in entry), cold
     assert all(warm[k][0] > 0 for k in entry), warm
     assert all(misses == 0 for _, misses in warm.values()), f"compiled again in a second process: {warm}"

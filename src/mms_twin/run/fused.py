@@ -201,15 +201,17 @@ def fused_ticks(plant, controller, trace: TraceBuffer, at: TraceLayout, signals,
     """A :class:`FusedTicks` for this pair, or why the loop keeps the protocol path (one line):
     faults (they act between the controller and the plant), a plant other than the twin on its
     compiled period, a controller other than a DSC on its compiled tick (or a subclass, whose
-    ``step`` may differ), or a plant whose ``step`` is wrapped."""
+    ``step`` may differ), or a plant whose ``step`` is wrapped (unless the wrapper says it is
+    ``first_tick_only``, as the start-up probe's: tick 0 always runs on the protocol path)."""
     from mms_twin.plant.twin import TwinPlant
 
     if faults:
         return "faults act between the controller and the plant"
     if type(plant) is not TwinPlant or plant.period_block() is None:
         return "the plant is not the twin on its compiled period"
-    if "step" in vars(plant):
-        return "the plant's step is wrapped"
+    wrapper = vars(plant).get("step")
+    if wrapper is not None and not getattr(wrapper, "first_tick_only", False):
+        return "the plant's step is wrapped"  # it must see every tick; a start-up probe sees only tick 0
     if type(controller) is not DynamicSurfaceController or controller.compiled_tick is None:
         return "the controller's tick is not the compiled DSC tick"
     return FusedTicks(plant, controller, trace, at, signals)

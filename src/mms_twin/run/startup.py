@@ -41,7 +41,9 @@ def probe_first_tick(plant: Any) -> None:
 
     The plant's bound ``step`` is shadowed by an instance attribute that writes the record
     once and then only forwards (the loop may hold the bound attribute for the whole run), so
-    the plant, its results and the trace are untouched. Without the variable this returns at
+    the plant, its results and the trace are untouched. It is marked ``first_tick_only``: the
+    loop's compiled blocks (run/fused.py), which start after tick 0, may still be used, so the
+    run takes the path it takes unprobed. Without the variable this returns at
     once and nothing is wrapped.
     """
     path = os.environ.get(FIRST_TICK_ENV)
@@ -64,6 +66,7 @@ def probe_first_tick(plant: Any) -> None:
         Path(path).write_text(json.dumps(record) + "\n", encoding="utf-8")
         return out
 
+    first_step.first_tick_only = True  # type: ignore[attr-defined]  # run/fused.py: blocks may bypass it after tick 0
     try:
         plant.step = first_step
     except AttributeError:  # a plant with __slots__: no probe (measurement only, never an error)
