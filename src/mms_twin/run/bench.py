@@ -59,19 +59,20 @@ def _open_loop_period(scenario: Scenario) -> float:
     return best
 
 
-def _closed_loop_period(scenario: Scenario):
+def _closed_loop_period(scenario: Scenario, *, compiled: bool = True):
     """Best wall time per tick of the whole closed loop (sensors, controller, trace), and the
-    trace of that run."""
+    trace of that run; ``compiled=False`` keeps every tick on the protocol path (no compiled
+    blocks, run/fused.py)."""
     plant_rng, ctrl_rng = seeds(scenario)
     plant = make_plant(scenario)
     controller = build_controller(scenario, rng=ctrl_rng)
     signals = sample_signals(scenario)
     warm = Signals(*(getattr(signals, f.name)[:5] for f in dataclasses.fields(Signals)))
-    run_loop(plant, controller, warm, rng=np.random.default_rng(0))
+    run_loop(plant, controller, warm, rng=np.random.default_rng(0), compiled=compiled)
     best, result = np.inf, None
     for _ in range(REPEATS):
         start = time.perf_counter()
-        result = run_loop(plant, controller, signals, rng=seeds(scenario)[0])
+        result = run_loop(plant, controller, signals, rng=seeds(scenario)[0], compiled=compiled)
         best = min(best, (time.perf_counter() - start) / max(result.ticks, 1))
     return best, result
 
@@ -183,6 +184,7 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     bare_period = substeps / bare["steps_per_second"]
     twin_period = _open_loop_period(scenario)
     closed_period, result = _closed_loop_period(scenario)
+    protocol_period, _ = _closed_loop_period(scenario, compiled=False)
     design = design_model(scenario)
     ctrl_tick = tick_cost(controller, n_ticks=2000, repeats=REPEATS, design=design)
 
@@ -212,6 +214,8 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         ("bare mj_step", f"{bare['steps_per_second']:,.0f} steps/s", f"{bare['real_time_factor']:.2f}x real time"),
         ("twin plant, open loop", f"{twin_period * 1e6:.0f} us/period", f"{period / twin_period:.2f}x real time"),
         (f"closed loop twin + {controller}", f"{closed_period * 1e6:.0f} us/tick", f"{period / closed_period:.2f}x real time"),
+        ("  the same, every tick on the protocol path", f"{protocol_period * 1e6:.0f} us/tick",
+         f"{period / protocol_period:.2f}x real time"),
         (f"mms-twin run path, {run_seconds:g} s (loop+trace+.rrd)", f"{run_tick * 1e6:.0f} us/tick",
          f"{period / run_tick:.2f}x real time"),
         ("bare mj_step replaying that run", f"{replay_tick * 1e6:.0f} us/period",
@@ -242,6 +246,7 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         f"  run with recording / bare mj_step of that run (issue 15 goal 2): {run_tick / replay_tick:.2f} wall,"
         f" {goal['run_cpu'] / goal['replay_cpu']:.2f} CPU time",
         f"  closed loop / twin plant alone:                {closed_period / twin_period:.2f}",
+        f"  closed loop, compiled blocks / protocol path:  {closed_period / protocol_period:.2f}",
         f"  {controller} tick / twin physics period:        {ctrl_tick / twin_period:.3f}",
     ]
     if gym_step is not None and controller == "proposed":

@@ -5,7 +5,10 @@
 the torques held on [t_k, t_k+1), faults act on what is sensed and actuated, and the plant
 advances one control period. The trace row of tick k is the state at t_k with the torques applied
 after it. The loop never looks inside the plant or the controller beyond their protocols, so it
-is tested against mocks.
+is tested against mocks. One exception, for speed only: where the plant is the twin on its
+compiled period and the controller a DSC on its compiled tick, and no fault acts, blocks of
+ticks after the first run as one compiled call (:mod:`mms_twin.run.fused`) that gives the same
+trace, plant and controller state bit for bit; ``compiled=False`` keeps the protocol path.
 """
 
 from __future__ import annotations
@@ -114,9 +117,9 @@ def run_loop(
     trace = TraceBuffer(columns, n_ticks)
     at = trace_layout(columns)
     signal_names = tuple(controller.signal_names)
-    # Per tick the loop is Python around two mj_steps, so everything that can be is done once
-    # here: the signals as lists of floats, the row positions as locals (docs/plant.md, "The
-    # closed loop against bare physics").
+    # On the protocol path a tick is Python around two mj_steps, so everything that can be is
+    # done once here: the signals as lists of floats, the row positions as locals
+    # (docs/plant.md, "The closed loop against bare physics").
     times = signals.time.tolist()
     ref_angle = signals.reference_angle.tolist()
     ref_velocity = signals.reference_velocity.tolist()
