@@ -26,6 +26,8 @@ encoder reading and the reference.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import numpy.typing as npt
 
@@ -34,6 +36,12 @@ from mms_twin.control.dsc import DynamicSurfaceController, _dsc_tick
 from mms_twin.interface import N_MOTORS, Measurement
 from mms_twin.io.trace import TraceBuffer, TraceLayout
 from mms_twin.plant.period import DRIVE, NOISE, OK, arena_passed, read_state, run_period
+
+if TYPE_CHECKING:
+    from mms_twin.control.base import Controller
+    from mms_twin.plant.base import Plant
+    from mms_twin.plant.twin import TwinPlant
+    from mms_twin.run.loop import Signals
 
 BLOCK_TICKS = 250
 """Ticks per compiled call: ~40 ms of this twin, so Ctrl-C and SIGTERM (handled by Python
@@ -147,8 +155,8 @@ class FusedTicks:
     would.
     """
 
-    def __init__(self, plant, controller: DynamicSurfaceController, trace: TraceBuffer,
-                 at: TraceLayout, signals) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, plant: TwinPlant, controller: DynamicSurfaceController, trace: TraceBuffer,
+                 at: TraceLayout, signals: Signals) -> None:
         self.plant = plant
         self.controller = controller
         self.trace = trace
@@ -182,8 +190,9 @@ class FusedTicks:
             status, deepest = run_ticks(
                 block.config, block.work, block.geom_pinion, block.next_period,
                 plant.control_period, block.penetration, signals.time, signals.reference_angle,
-                signals.reference_velocity, signals.envelope, drive, noise, start, self.trace.reserve(n), self._cols, meas, progress,
-                *self.controller.compiled_tick, self._out,
+                signals.reference_velocity, signals.envelope, drive, noise, start,
+                self.trace.reserve(n), self._cols, meas, progress, *self.controller.compiled_tick,
+                self._out,
             )  # fmt: skip
         finally:
             done = int(progress[0])
@@ -196,8 +205,8 @@ class FusedTicks:
                            load_velocity=float(meas[10]))
 
 
-def fused_ticks(plant, controller, trace: TraceBuffer, at: TraceLayout, signals,
-                *, faults: bool) -> FusedTicks | str:  # type: ignore[no-untyped-def]
+def fused_ticks(plant: Plant, controller: Controller, trace: TraceBuffer, at: TraceLayout,
+                signals: Signals, *, faults: bool) -> FusedTicks | str:
     """A :class:`FusedTicks` for this pair, or why the loop keeps the protocol path (one line):
     faults (they act between the controller and the plant), a plant other than the twin on its
     compiled period, a controller other than a DSC on its compiled tick (or a subclass, whose
