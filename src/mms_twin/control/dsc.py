@@ -680,7 +680,6 @@ class DynamicSurfaceController:
             signals=SignalValues(SIGNAL_NAMES, _SIGNAL_INDEX, values),
         )
 
-
     @property
     def compiled_tick(self) -> tuple | None:
         """The arguments of :func:`_dsc_tick` after (time, y_d, ẏ_d) and before ``out``, for a
