@@ -196,3 +196,25 @@ def test_a_run_with_faults_keeps_the_protocol_path(monkeypatch) -> None:
     result = run_loop(make_plant(sc), build_controller(sc, rng=ctrl_rng), sample_signals(sc),
                       rng=plant_rng, faults=schedule)
     assert result.ticks == sc.n_ticks and steps[0] == sc.n_ticks
+
+
+def test_the_warm_up_loads_the_kernel_the_run_then_uses_and_moves_nothing() -> None:
+    """mms-twin run loads run_ticks before its timed loop (its compile, once per install, is
+    ~3 s): the warm-up must be the very specialisation the blocks call, and change no state."""
+    sc = scenario(0.05, sensors=NOISY_SENSORS)
+    plant_rng, ctrl_rng = seeds(sc)
+    plant, controller = make_plant(sc), build_controller(sc, rng=ctrl_rng)
+    plant.reset(np.random.default_rng(1))
+    arrays = [a.copy() for a in (plant.data.qpos, plant.data.qvel, plant.period_block().work,
+                                 *(x for x in controller.compiled_tick if isinstance(x, np.ndarray)))]
+    assert fused_module.warm_up(plant, controller)
+    after = [plant.data.qpos, plant.data.qvel, plant.period_block().work,
+             *(x for x in controller.compiled_tick if isinstance(x, np.ndarray))]
+    assert all(np.array_equal(a, b) for a, b in zip(arrays, after, strict=True))
+    dispatcher = getattr(fused_module.run_ticks, "_dispatcher", fused_module.run_ticks)
+    compiled = len(dispatcher.signatures)
+    warmed = run_loop(plant, controller, sample_signals(sc), rng=plant_rng)
+    assert len(dispatcher.signatures) == compiled, "the run compiled another specialisation"
+    assert_same(warmed.trace.as_dict(), run(sc, compiled=False)[0].trace.as_dict())
+    lumped = scenario(0.01, kind="lumped")
+    assert not fused_module.warm_up(make_plant(lumped), build_controller(lumped, rng=seeds(lumped)[1]))

@@ -224,3 +224,26 @@ def fused_ticks(plant: Plant, controller: Controller, trace: TraceBuffer, at: Tr
     if type(controller) is not DynamicSurfaceController or controller.compiled_tick is None:
         return "the controller's tick is not the compiled DSC tick"
     return FusedTicks(plant, controller, trace, at, signals)
+
+
+def warm_up(plant: Plant, controller: Controller) -> bool:
+    """Load :func:`run_ticks` from numba's cache (or compile it, once per install) now, for a
+    pair that will take the compiled blocks, so a run pays that before its timed loop, as the
+    plant and the controller pay theirs when they are built; returns whether it did. A call with
+    no tick: the kernel reads the plant's state and changes nothing."""
+    from mms_twin.io.trace import standard_columns, trace_layout
+    from mms_twin.run.loop import Signals
+
+    columns = standard_columns(controller.signal_names)
+    trace = TraceBuffer(columns, 1)
+    one = np.zeros(1)
+    made = fused_ticks(plant, controller, trace, trace_layout(columns), Signals(one, one, one, one, one),
+                       faults=False)  # fmt: skip
+    if isinstance(made, str):
+        return False
+    block = plant.period_block()
+    nothing = np.empty((0, N_MOTORS + 1))
+    run_ticks(block.config, block.work, block.geom_pinion, block.next_period, plant.control_period,
+              block.penetration, one, one, one, one, nothing, nothing.copy(), 0, trace.reserve(0),
+              made._cols, made._meas, made._progress, *controller.compiled_tick, made._out)  # fmt: skip
+    return True

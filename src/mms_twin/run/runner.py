@@ -382,6 +382,10 @@ def execute(
         send(trace, stop)  # only a live sink exists during the loop
         progress.update(stop * scenario.control_period)
 
+    if scenario.plant.kind == "twin" and not scenario.faults:
+        from mms_twin.run.fused import warm_up
+
+        warm_up(plant, controller)  # the compiled loop's kernel, outside the timed loop
     probe_first_tick(plant)
     wall_start, cpu_start = time.perf_counter(), time.process_time()
     result: LoopResult = run_loop(
