@@ -122,7 +122,12 @@ def test_the_probe_writes_once_and_leaves_the_plant_and_the_trace_unchanged(tmp_
 
     blocks = []
     run_blocks = fused.FusedTicks.run
-    monkeypatch.setattr(fused.FusedTicks, "run", lambda self, *a: blocks.append(a[0]) or run_blocks(self, *a))
+    def run(self, start, stop, measurement):  # blocks that run ticks (not the warm-up's empty one)
+        if stop > start:
+            blocks.append(start)
+        return run_blocks(self, start, stop, measurement)
+
+    monkeypatch.setattr(fused.FusedTicks, "run", run)
     scenario = load_scenario(_scenario(tmp_path, duration=0.05, plant="twin", recording=False))
     plain = execute(scenario, quiet=True).trace
     record = tmp_path / "first_tick.json"

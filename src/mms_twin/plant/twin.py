@@ -670,7 +670,7 @@ class TwinPlant:
         drive[:, :N_MOTORS] = motor
         drive[:, N_MOTORS] = load + 0.0  # + extra_load_torque (float 0.0), as step adds it
         noise = np.zeros((n, N_MOTORS + 1))
-        if self._encoders_noisy:
+        if self._encoders_noisy and n:  # no period, no draw (also before the first reset)
             self._encoders.draw_noise_block(noise)
         return drive, noise
 

@@ -229,7 +229,7 @@ def fused_ticks(plant: Plant, controller: Controller, trace: TraceBuffer, at: Tr
 def warm_up(plant: Plant, controller: Controller) -> bool:
     """Load :func:`run_ticks` from numba's cache (or compile it, once per install) now, for a
     pair that will take the compiled blocks, so a run pays that before its timed loop, as the
-    plant and the controller pay theirs when they are built; returns whether it did. A call with
+    plant and the controller pay theirs when they are built; returns whether it did. A block of
     no tick: the kernel reads the plant's state and changes nothing."""
     from mms_twin.io.trace import standard_columns, trace_layout
     from mms_twin.run.loop import Signals
@@ -241,9 +241,7 @@ def warm_up(plant: Plant, controller: Controller) -> bool:
                        faults=False)  # fmt: skip
     if isinstance(made, str):
         return False
-    block = plant.period_block()
-    nothing = np.empty((0, N_MOTORS + 1))
-    run_ticks(block.config, block.work, block.geom_pinion, block.next_period, plant.control_period,
-              block.penetration, one, one, one, one, nothing, nothing.copy(), 0, trace.reserve(0),
-              made._cols, made._meas, made._progress, *controller.compiled_tick, made._out)  # fmt: skip
+    at_rest = Measurement(time=0.0, motor_angles=np.zeros(N_MOTORS), motor_velocities=np.zeros(N_MOTORS),
+                          load_angle=0.0, load_velocity=0.0)  # fmt: skip
+    made.run(0, 0, at_rest)  # the blocks' own call, with no tick
     return True
