@@ -231,7 +231,9 @@ def _wait_rows(out: Path, n: int, proc: subprocess.Popen, timeout: float = 120.0
 @pytest.mark.slow
 def test_an_interrupted_sweep_resumes_with_only_the_missing_runs(tmp_path, sig):
     text = SWEEP.replace("[0.1, 0.2]", "[0.1, 0.15, 0.2]")
-    base = BASE.replace('kind = "lumped"', 'kind = "twin"').replace("duration = 0.3", "duration = 0.5")
+    # 12 twin runs of 2 s (~0.25 s each in the compiled loop): the signal lands mid-sweep even
+    # when the machine is loaded and the row poll lags (0.5 s runs could all end before it)
+    base = BASE.replace('kind = "lumped"', 'kind = "twin"').replace("duration = 0.3", "duration = 2.0")
     path = write_sweep(tmp_path, text, base=base)
     out = tmp_path / "out"
     proc = _sweep_process(path, out, "--jobs", "1")
