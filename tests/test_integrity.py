@@ -644,7 +644,7 @@ def test_a_viewer_that_goes_away_mid_run_costs_the_file_nothing(tmp_path):
         port = s.getsockname()[1]
     server = subprocess.Popen(
         [sys.executable, "-c", "import rerun as rr, time; r = rr.RecordingStream('viewer'); "
-         f"print(r.serve_grpc(grpc_port={port}), flush=True); time.sleep(600)"],
+         f"print(r.serve_relay(grpc_port={port}), flush=True); time.sleep(600)"],
         stdout=subprocess.PIPE, text=True, env=ENV,
     )
     try:

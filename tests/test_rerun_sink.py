@@ -264,7 +264,7 @@ def test_streaming_to_a_server_also_saves_the_file(tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     server = rr.RecordingStream("mms-twin-test-server")
-    url = server.serve_grpc(grpc_port=port)
+    url = server.serve_relay(grpc_port=port)
     sink = RerunSink(recording_path=tmp_path / "recording.rrd", connect_url=url, backlash_half_width=ALPHA)
     sink.send_chunk(synthetic_trace(200))
     path = sink.close()
@@ -273,6 +273,29 @@ def test_streaming_to_a_server_also_saves_the_file(tmp_path):
     _, batches = temporal_batches(path, "/error")
     assert sum(rb.num_rows for rb in batches) == 200
 
+
+
+def test_the_web_viewer_is_served_with_the_sdks_current_api(tmp_path):
+    # `--web` runs in a child process in the CLI tests, where a deprecation warning is only a
+    # line on stderr: here the sink is made in-process, so a renamed SDK call (GrpcServerSink
+    # became RelayServerSink in rerun-sdk 0.47) fails the suite before it is removed for good.
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sink = RerunSink(recording_path=tmp_path / "recording.rrd", web=True, backlash_half_width=ALPHA)
+        try:
+            sink.send_chunk(synthetic_trace(200))
+            path = sink.close()
+        finally:
+            sink.stop_serving()
+    assert sink.stream_error is None
+    assert sink.web_url and sink.web_url.startswith("http://127.0.0.1:")
+    deprecated = [str(w.message) for w in caught if issubclass(w.category, DeprecationWarning)
+                  and "rerun" in (w.filename + str(w.message)).lower()]  # fmt: skip
+    assert not deprecated, deprecated
+    _, batches = temporal_batches(path, "/error")
+    assert sum(rb.num_rows for rb in batches) == 200
 
 # -- the blueprint the viewer opens with (what it looks like: docs/img/rerun_viewer.png) ---------
 
@@ -353,7 +376,7 @@ def test_a_file_opens_playing_and_a_live_stream_follows(recording, tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     server = rr.RecordingStream("mms-twin-test-server")
-    url = server.serve_grpc(grpc_port=port)
+    url = server.serve_relay(grpc_port=port)
     sink = RerunSink(recording_path=tmp_path / "live.rrd", connect_url=url, backlash_half_width=ALPHA)
     sink.send_chunk(synthetic_trace(20))
     path = sink.close()

@@ -357,7 +357,7 @@ class RerunSink:
             try:
                 # The server keeps every message for viewers that connect late (a browser opened
                 # after the run has finished still gets the whole run).
-                web_sink = rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc_port)
+                web_sink = rr.RelayServerSink(bind_ip="127.0.0.1", port=grpc_port)
                 rr.serve_web_viewer(web_port=web_port, open_browser=False,
                                     connect_to=f"rerun+http://127.0.0.1:{grpc_port}/proxy")
                 self.web_url = web_viewer_url(web_port=web_port, grpc_port=grpc_port)

@@ -3,9 +3,10 @@
 ``python -m mms_twin.run.soak --seconds 600`` runs ``scenarios/paper_sine.toml`` (or
 ``--scenario``) for 600 s of simulated time with ``proposed`` on the MuJoCo twin and prints what
 it measured; exit 1 if a claim fails. The test suite runs a short form (tests/test_integrity.py).
-``--recording`` also records to a temporary ``.rrd`` as a real run does: measured on rerun-sdk
-0.46, the SDK's file sink then grows the RSS by ~1.7 MiB per simulated minute, in proportion to the
-chunks written (none without the sink; same growth with synthetic chunks and no simulation), so
+``--recording`` also records to a temporary ``.rrd`` as a real run does: the SDK's file sink then
+grows the RSS in proportion to the chunks written (``--seconds 180 --recording``, first quarter to
+end: +1.18 MiB on rerun-sdk 0.46.1, +1.67 MiB on 0.47.0, i.e. 0.5–0.75 MiB per simulated minute;
+none without the sink; the same growth with synthetic chunks and no simulation), so
 the memory claim is about the twin, the controller and the trace, and ``--recording`` shows the
 sink's share as a failed "flat".
 
