@@ -367,8 +367,8 @@ def execute(
     progress = Progress(scenario.duration, label=f"{scenario.name}:{label}", quiet=quiet)
 
     # A live sink gets a chunk every 200 ticks. A file-only recording is sent after the loop in
-    # blocks of RECORD_BLOCK_TICKS: every chunk costs a fixed ~35 send_columns calls
-    # (docs/plant.md, "The closed loop against bare physics"). Progress moves every chunk.
+    # blocks of RECORD_BLOCK_TICKS: every chunk costs a fixed ~45 send_columns calls, one per
+    # entity (docs/plant.md, "The closed loop against bare physics"). Progress moves every chunk.
     chunk_ticks = 200 if live else 2000
     sent = 0
 
