@@ -167,6 +167,16 @@ def _size_align(field_type: Any) -> tuple[int, int]:
         for extent in field_type.extents:
             size *= int(extent)
         return size, align
+    if isinstance(field_type, (ast_nodes.AnonymousStructDecl, ast_nodes.AnonymousUnionDecl)):
+        # a member of an unnamed struct or union type (mjModel's visual settings): laid out
+        # like a struct, or all at offset 0 for a union
+        union = isinstance(field_type, ast_nodes.AnonymousUnionDecl)
+        offset, max_align = 0, 1
+        for member in field_type.fields:
+            size, align = _size_align(member.type)
+            offset = max(offset, size) if union else -(-offset // align) * align + size
+            max_align = max(max_align, align)
+        return -(-offset // max_align) * max_align, max_align
     if isinstance(field_type, ast_nodes.ValueType):
         name = field_type.name
         if name in _SCALARS:
