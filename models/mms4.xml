@@ -6,6 +6,8 @@
     <flag multiccd="disable" diagexact="enable"/>
   </option>
 
+  <size nuser_geom="82"/>
+
   <statistic extent="0.5" center="0 0 0"/>
 
   <visual>

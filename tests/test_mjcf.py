@@ -139,7 +139,8 @@ def test_build_model_compiles_once_per_geometry_and_hands_out_copies_of_their_ow
     first, second = build_model(g), build_model(g)
     assert mjcf._compiled.cache_info().hits >= hits + 1  # the second came from the cache
     assert first is not second
-    assert _saved(first) == _saved(second) == _saved(mjcf.build_spec(g).compile())  # same bits
+    # same bits as a fresh compile (with the pre-test polygons written, plant/pretest.py)
+    assert _saved(first) == _saved(second) == _saved(mjcf._compiled.__wrapped__(g))
     first.opt.timestep = 1e-3  # a caller's edit stays in its copy
     first.geom_friction[:] = 0.0
     third = build_model(g)

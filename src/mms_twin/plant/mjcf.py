@@ -33,6 +33,7 @@ import numpy as np
 
 from mms_twin.interface import LOAD_NAME, MOTOR_NAMES
 from mms_twin.plant.geometry import GearTrainSpec
+from mms_twin.plant import pretest
 
 DEFAULT_MODEL_PATH: Path = Path("models") / "mms4.xml"
 """The generated copy of the default model for the MuJoCo viewer, relative to the working
@@ -107,6 +108,10 @@ def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
     spec.visual.global_.offwidth = 1280
     spec.stat.center = [0.0, 0.0, 0.0]
     spec.stat.extent = 0.5
+
+    # Room in every geom's user row for its tooth-pair pre-test polygon (plant/pretest.py),
+    # written after compiling, from the compiled meshes.
+    spec.nuser_geom = pretest.USER_SIZE
 
     spec.add_numeric(name="gear_ratio", data=[g.gear_ratio])
     spec.add_numeric(name="backlash", data=[g.backlash_angle])
@@ -205,8 +210,13 @@ def build_model(geometry: GearTrainSpec | None = None) -> mujoco.MjModel:
 
 @functools.lru_cache(maxsize=8)
 def _compiled(geometry: GearTrainSpec) -> mujoco.MjModel:
-    """The compiled model of ``geometry``, never handed out (:func:`build_model` copies it)."""
-    return build_spec(geometry).compile()
+    """The compiled model of ``geometry``, never handed out (:func:`build_model` copies it),
+    its teeth carrying their pre-test polygons (plant/pretest.py)."""
+    model = build_spec(geometry).compile()
+    teeth = [g for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH
+             and (model.geom_contype[g] or model.geom_conaffinity[g])]  # fmt: skip
+    pretest.write_polygons(model, teeth)
+    return model
 
 
 def to_xml(geometry: GearTrainSpec | None = None) -> str:

@@ -53,6 +53,7 @@ from mms_twin.plant.disturbance import Disturbance, DisturbanceSpec
 from mms_twin.plant.friction import FrictionSpec, explicit_timestep_limit, friction_kernel, pack
 from mms_twin.plant.geometry import GearTrainSpec
 from mms_twin.plant.mjcf import LOAD_BODY, PINION_BODIES, build_model
+from mms_twin.plant import pretest
 from mms_twin.plant.sensors import Encoders, SensorSpec
 from mms_twin.plant.substep import LongStepper, gap_state, long_step_contact, long_step_rule
 
@@ -331,6 +332,10 @@ class TwinPlant:
         self._reset_done = False
         self._drawn: tuple | None = None  # draw_periods' count and generator states
         self._init_compiled_period(compiled_period)
+        # Tooth pairs proven apart skip MuJoCo's narrow phase; the contacts and every bit of the
+        # run are the same without it (plant/pretest.py).
+        self.pretest_reason = pretest.install()
+        """Why MuJoCo's narrow phase runs without the tooth-pair pre-test ("" when it runs with)."""
         self._warm_up()
 
     def _init_compiled_period(self, wanted: bool) -> None:
