@@ -163,6 +163,7 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     """Measure and format the figures (one run, same process, same load)."""
     from mms_twin.control.bench import tick_cost
     from mms_twin.io.rerun_sink import RerunSink
+    from mms_twin.plant import pretest
     from mms_twin.plant.mjcf import baseline_model, build_model
     from mms_twin.plant.model_tools import bare_physics_rate
     from mms_twin.run.startup import startup_rows
@@ -176,11 +177,22 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
 
     # Today's model against the one before the speed work (issue 15), the same drive, runs
     # interleaved so both see the same machine load; best of REPEATS each.
+    # The current model also without the tooth-pair pre-test (plant/pretest.py), to show what
+    # that lever gives (same bits either way).
     current, before = build_model(geometry), baseline_model()
+
+    def without_pretest() -> dict[str, float]:
+        pretest.uninstall()
+        try:
+            return bare_physics_rate(model=current, seconds=seconds, pretest=False)
+        finally:
+            pretest.install()
+
     runs = [(bare_physics_rate(model=current, seconds=seconds),
-             bare_physics_rate(model=before, seconds=seconds)) for _ in range(REPEATS)]
+             bare_physics_rate(model=before, seconds=seconds), without_pretest()) for _ in range(REPEATS)]
     bare = max((r[0] for r in runs), key=lambda r: r["real_time_factor"])
     bare_before = max((r[1] for r in runs), key=lambda r: r["real_time_factor"])
+    bare_plain = max((r[2] for r in runs), key=lambda r: r["real_time_factor"])
     bare_period = substeps / bare["steps_per_second"]
     twin_period = _open_loop_period(scenario)
     closed_period, result = _closed_loop_period(scenario)
@@ -212,6 +224,8 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         ("bare mj_step, model before issue 15", f"{bare_before['steps_per_second']:,.0f} steps/s",
          f"{bare_before['real_time_factor']:.2f}x real time ({bare_before['physics_timestep'] * 1e3:g} ms)"),
         ("bare mj_step", f"{bare['steps_per_second']:,.0f} steps/s", f"{bare['real_time_factor']:.2f}x real time"),
+        ("  the same, without the tooth-pair pre-test", f"{bare_plain['steps_per_second']:,.0f} steps/s",
+         f"{bare_plain['real_time_factor']:.2f}x real time"),
         ("twin plant, open loop", f"{twin_period * 1e6:.0f} us/period", f"{period / twin_period:.2f}x real time"),
         (f"closed loop twin + {controller}", f"{closed_period * 1e6:.0f} us/tick", f"{period / closed_period:.2f}x real time"),
         ("  the same, every tick on the protocol path", f"{protocol_period * 1e6:.0f} us/tick",
@@ -242,6 +256,7 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         "ratios (the figures to compare between versions; absolute times vary with machine load):",
         f"  bare physics, now / before issue 15 (simulated s per wall s): "
         f"{bare['real_time_factor'] / bare_before['real_time_factor']:.2f}",
+        f"  bare physics, tooth-pair pre-test on / off:    {bare['real_time_factor'] / bare_plain['real_time_factor']:.2f}",
         f"  closed loop / bare physics per control period: {closed_period / bare_period:.2f}",
         f"  run with recording / bare mj_step of that run (issue 15 goal 2): {run_tick / replay_tick:.2f} wall,"
         f" {goal['run_cpu'] / goal['replay_cpu']:.2f} CPU time",
