@@ -85,6 +85,25 @@ def test_the_superset_polygon_holds_every_point_and_hugs_the_hull():
         assert np.all(edges[:, 4] - hull_reach < 0.05 * np.ptp(points, axis=0).max())
 
 
+@pytest.mark.parametrize("backlash", [0.71e-3, 1.4e-3])
+def test_every_tooth_lies_inside_its_polygon(backlash):
+    # the polygons are computed once per mesh and moved to each tooth: each must still hold
+    # that tooth's own hull (mesh vertices placed by the geom's pose), strictly
+    from mms_twin.plant.geometry import GearTrainSpec
+
+    model = build_model(GearTrainSpec(circular_backlash=backlash))
+    rotation = np.empty(9)
+    for g in teeth(model):
+        mesh = model.geom_dataid[g]
+        mujoco.mju_quat2Mat(rotation, model.geom_quat[g])
+        hull = model.mesh_vert[model.mesh_vertadr[mesh] : model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]]
+        body = hull @ rotation.reshape(3, 3).T + model.geom_pos[g]
+        k = int(model.geom_user[g, 1])
+        edges = model.geom_user[g, pretest.HEADER : pretest.HEADER + 5 * k].reshape(k, 5)
+        assert np.all(body[:, :2] @ edges[:, 2:4].T < edges[:, 4]), f"geom {g}"
+    assert len(teeth(model)) == model.ngeom - sum(model.geom_contype == 0)
+
+
 def test_a_pair_is_only_dropped_when_its_hulls_are_apart():
     model = build_model()
     data = mujoco.MjData(model)

@@ -5,15 +5,16 @@ MuJoCo passes every geom pair that survives its broad and mid phase to narrow-ph
 get there and about 7 touch: the rest are teeth entering or leaving a mesh, their boxes
 overlapping, ~0.5 mm apart or more (docs/plant.md, "Speed levers"). MuJoCo asks
 ``mjcb_contactfilter(m, d, g1, g2)`` about each candidate first, in place of its contype /
-conaffinity rule. :func:`install` puts :func:`_pretest` there, which
+conaffinity rule. :func:`install` puts a compiled callback there
+(``_pretest_kernel.pretest``), which
 
 1. keeps MuJoCo's rule: a pair is dropped when neither ``contype1 & conaffinity2`` nor
    ``contype2 & conaffinity1`` is set (``filterBitmask``, the only thing the callback replaces);
 2. for two geoms that carry a pre-test polygon (``geom_user`` row starting with :data:`MAGIC`,
    written by :func:`write_polygons`; none in any other model) on bodies whose z axis is the
    world's (off-axis terms of ``xmat`` below :data:`TILT`, true of a gear turning on its
-   hinge), drops the pair when a
-   separating axis of the two polygons shows them further apart than the pair's margin.
+   hinge), drops the pair when a separating axis of the two polygons shows them further apart
+   than the pair's margin.
 
 Each polygon encloses its tooth's convex hull projected along the body's z axis: the supporting
 lines of hull edges no more than :data:`MAX_TURN` apart in direction, so every hull vertex lies
@@ -136,22 +137,35 @@ def write_polygons(model: mujoco.MjModel, geoms: npt.ArrayLike) -> None:
     """Write the pre-test polygon of each mesh geom in ``geoms`` into ``model.geom_user``: its
     hull (``mesh_vert`` placed by ``geom_pos``/``geom_quat``) projected on its body's xy plane.
     Needs ``nuser_geom`` ≥ :data:`USER_SIZE`; the polygon follows the mesh, so a model whose
-    meshes are edited must be written again."""
+    meshes are edited must be written again.
+
+    The polygon is computed once per mesh; a geom placed as the mesh's first one turned about z
+    (every tooth of a gear) gets that polygon moved rigidly (the same lines, hence a superset of
+    its own hull), any other placement its own.
+    """
     if model.nuser_geom < USER_SIZE:
         raise ValueError(f"nuser_geom is {model.nuser_geom}; the pre-test needs {USER_SIZE}")
-    rotation = np.empty(9)
-    by_shape: dict[tuple[int, bytes, bytes], npt.NDArray[np.float64]] = {}
+    first: dict[int, tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]] = {}
     for g in np.asarray(geoms, dtype=np.intp):
         if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH:
             raise ValueError(f"geom {g} is not a mesh")
         mesh = int(model.geom_dataid[g])
-        key = (mesh, model.geom_pos[g].tobytes(), model.geom_quat[g].tobytes())
-        if key not in by_shape:
-            start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
-            mujoco.mju_quat2Mat(rotation, model.geom_quat[g])
-            body = model.mesh_vert[start : start + count] @ rotation.reshape(3, 3).T + model.geom_pos[g]
-            by_shape[key] = polygon_rows(superset_polygon(body[:, :2]))
-        model.geom_user[g, :USER_SIZE] = by_shape[key]
+        rotation = np.empty(9)
+        mujoco.mju_quat2Mat(rotation, model.geom_quat[g])
+        rotation = rotation.reshape(3, 3)
+        known = first.get(mesh)
+        if known is not None:
+            r0, p0, polygon0 = known
+            turn = rotation @ r0.T  # from the first geom's placement to this one's
+            if max(abs(turn[0, 2]), abs(turn[1, 2]), abs(turn[2, 0]), abs(turn[2, 1])) < 1e-12:
+                shift = model.geom_pos[g][:2] - turn[:2, :2] @ p0[:2]
+                model.geom_user[g, :USER_SIZE] = polygon_rows(polygon0 @ turn[:2, :2].T + shift)
+                continue
+        start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+        body = model.mesh_vert[start : start + count] @ rotation.T + model.geom_pos[g]
+        polygon = superset_polygon(body[:, :2])
+        first.setdefault(mesh, (rotation, model.geom_pos[g].copy(), polygon))
+        model.geom_user[g, :USER_SIZE] = polygon_rows(polygon)
 
 
 def separation(row_a: npt.ArrayLike, pose_a: npt.ArrayLike, row_b: npt.ArrayLike, pose_b: npt.ArrayLike) -> float:
