@@ -246,3 +246,39 @@ def test_a_twin_runs_with_it():
         assert pretest.installed()
     finally:
         pretest.uninstall()
+
+
+def test_a_stale_cached_filter_is_compiled_again(monkeypatch):
+    # numba's cache keeps what was compiled in (offsets of another MuJoCo, constants before an
+    # edit): a cached callback that reports other values is replaced by a fresh compile
+    pretest.uninstall()
+    real = pretest._compiled
+    calls = []
+
+    class Stale:
+        address = 0
+
+        @staticmethod
+        def ctypes(m, d, g1, g2):
+            return -7
+
+    def compiled(cache):
+        calls.append(cache)
+        return Stale() if cache else real(cache=False)
+
+    monkeypatch.setattr(pretest, "_compiled", compiled)
+    try:
+        assert pretest.install() == "" and pretest.installed()
+        assert calls == [True, False]
+    finally:
+        pretest.uninstall()
+
+
+def test_constants_that_disagree_keep_it_out(monkeypatch):
+    from mms_twin.plant import _pretest_kernel
+
+    pretest.uninstall()
+    monkeypatch.setattr(_pretest_kernel, "constants", lambda: (3, 0, 0))
+    reason = pretest.install()
+    assert "disagrees with mujoco.introspect's layout or pretest.py" in reason and not pretest.installed()
+    pretest.uninstall()

@@ -3,8 +3,9 @@ numba function of the raw ``mjModel*``/``mjData*`` (compiled to a C callback by
 ``pretest.install``; imports numba, so only a twin's construction imports it).
 
 The struct offsets are module constants, compiled in: numba caches the callback, and a cache
-made under another MuJoCo would carry that MuJoCo's offsets, so ``install`` asks the compiled
-callback for them (``g1 = -1``) and recompiles it uncached when they differ.
+made under another MuJoCo would carry that MuJoCo's offsets (or one made before an edit of
+pretest.py's constants, a file numba does not watch for this one), so ``install`` asks the
+compiled callback for them (``g1 = -1``) and recompiles it uncached when they differ.
 """
 
 from __future__ import annotations
@@ -18,6 +19,11 @@ LAYOUT_NAMES = ("nuser_geom", "geom_contype", "geom_conaffinity", "geom_bodyid",
                  "geom_user", "xpos", "xmat")  # fmt: skip
 
 
+def constants() -> tuple[int, ...]:
+    """:data:`HEADER`, MAGIC − 2**40 and TILT·1e15 as integers, as :func:`pretest` reports them."""
+    return HEADER, int(MAGIC - 1099511627776.0), int(round(TILT * 1e15))
+
+
 def offsets() -> tuple[int, ...]:
     """Byte offsets of :data:`LAYOUT_NAMES` in this MuJoCo's mjModel (first six) and mjData."""
     model, data = struct_layout("mjModel"), struct_layout("mjData")
@@ -29,11 +35,14 @@ def offsets() -> tuple[int, ...]:
 
 def pretest(m, d, g1, g2):  # type: ignore[no-untyped-def]
     """``mjcb_contactfilter(m, d, g1, g2)``: 1 drops the pair (plant/pretest.py). ``g1 = -1``
-    returns the compiled-in offset number ``g2`` instead (:func:`mms_twin.plant.pretest.install`
-    checks them against :func:`offsets`)."""
+    returns the compiled-in value number ``g2`` of :func:`offsets` + :func:`constants` instead
+    (:func:`mms_twin.plant.pretest.install` checks them)."""
     if g1 < 0:
-        compiled_in = (_M_NUSER_GEOM, _M_CONTYPE, _M_CONAFFINITY, _M_BODYID, _M_MARGIN, _M_USER, _D_XPOS, _D_XMAT)
-        return compiled_in[g2] if 0 <= g2 < 8 else -1
+        # what was compiled in: the offsets, then the row layout and tolerances (constants()),
+        # which live in pretest.py, a file numba's cache of this one does not watch
+        compiled_in = (_M_NUSER_GEOM, _M_CONTYPE, _M_CONAFFINITY, _M_BODYID, _M_MARGIN, _M_USER, _D_XPOS, _D_XMAT,
+                       HEADER, int(MAGIC - 1099511627776.0), int(round(TILT * 1e15)))  # fmt: skip
+        return compiled_in[g2] if 0 <= g2 < len(compiled_in) else -1
     contype, conaffinity = load_ptr(m + _M_CONTYPE), load_ptr(m + _M_CONAFFINITY)
     if not ((load_i32(contype + 4 * g1) & load_i32(conaffinity + 4 * g2))
             or (load_i32(contype + 4 * g2) & load_i32(conaffinity + 4 * g1))):  # fmt: skip
