@@ -33,23 +33,7 @@ def tilted(data, body):
     return np.max(np.abs(data.xmat[body][[2, 5, 6, 7]])) > pretest.TILT
 
 
-def candidates(model, data):
-    """The geom pairs MuJoCo's broad and mid phase hand to the filter in the next step (a
-    Python filter that applies MuJoCo's own bitmask rule and records them)."""
-    seen = []
-
-    def record(m, d, g1, g2):
-        seen.append((g1, g2))
-        ct, ca = model.geom_contype, model.geom_conaffinity
-        return 0 if (ct[g1] & ca[g2]) or (ct[g2] & ca[g1]) else 1
-
-    previous = mujoco.get_mjcb_contactfilter()
-    mujoco.set_mjcb_contactfilter(record)
-    try:
-        mujoco.mj_collision(model, data)
-    finally:
-        mujoco.set_mjcb_contactfilter(previous)
-    return seen
+candidates = pretest.candidate_pairs
 
 
 def reversing_drive(model, on, periods=8, steps=200):
@@ -246,6 +230,14 @@ def test_a_twin_runs_with_it():
         assert pretest.installed()
     finally:
         pretest.uninstall()
+
+
+def test_listing_the_candidates_leaves_the_pretest_installed(installed):
+    model = build_model()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    assert candidates(model, data)
+    assert pretest.installed()
 
 
 def test_a_stale_cached_filter_is_compiled_again(monkeypatch):

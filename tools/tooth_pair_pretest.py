@@ -44,19 +44,7 @@ def drive(model: mujoco.MjModel, seconds: float, on: bool, count: bool = False) 
 
 
 def _count(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[int, int]:
-    pairs: list[tuple[int, int]] = []
-    ct, ca = model.geom_contype, model.geom_conaffinity
-
-    def record(m, d, g1, g2):  # type: ignore[no-untyped-def]
-        pairs.append((g1, g2))
-        return 0 if (ct[g1] & ca[g2]) or (ct[g2] & ca[g1]) else 1
-
-    previous = mujoco.get_mjcb_contactfilter()
-    mujoco.set_mjcb_contactfilter(record)
-    try:
-        mujoco.mj_collision(model, data)
-    finally:
-        mujoco.set_mjcb_contactfilter(previous)
+    pairs = pretest.candidate_pairs(model, data)
     dropped = 0
     for g1, g2 in pairs:
         if model.geom_user[g1, 0] == pretest.MAGIC and model.geom_user[g2, 0] == pretest.MAGIC:

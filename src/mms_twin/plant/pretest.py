@@ -44,7 +44,7 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
-    "HEADER", "MAGIC", "MAX_TURN", "MAX_VERTICES", "USER_SIZE", "install", "installed",
+    "HEADER", "MAGIC", "MAX_TURN", "MAX_VERTICES", "USER_SIZE", "candidate_pairs", "install", "installed",
     "polygon_rows", "separation", "superset_polygon", "uninstall", "write_polygons",
 ]
 
@@ -187,6 +187,39 @@ def separation(row_a: npt.ArrayLike, pose_a: npt.ArrayLike, row_b: npt.ArrayLike
     return best
 
 
+def candidate_pairs(model: mujoco.MjModel, data: mujoco.MjData) -> list[tuple[int, int]]:
+    """The geom pairs MuJoCo's broad and mid phase hand to the contact filter at ``data``'s
+    state (a diagnostic: ``mj_collision`` with a Python filter that records them and applies
+    MuJoCo's own bitmask rule; the filter installed before is put back). ``data``'s contacts are
+    then those of its current positions."""
+    pairs: list[tuple[int, int]] = []
+    contype, conaffinity = model.geom_contype, model.geom_conaffinity
+
+    def record(m: Any, d: Any, g1: int, g2: int) -> int:
+        pairs.append((g1, g2))
+        return 0 if (contype[g1] & conaffinity[g2]) or (contype[g2] & conaffinity[g1]) else 1
+
+    # The bindings know only the Python filters they set; the pre-test is set in C, so the C
+    # slot itself is put back.
+    slot = _slot()
+    previous, previous_raw = mujoco.get_mjcb_contactfilter(), slot.value
+    mujoco.set_mjcb_contactfilter(record)
+    try:
+        mujoco.mj_collision(model, data)
+    finally:
+        mujoco.set_mjcb_contactfilter(previous)
+        if previous is None:
+            slot.value = previous_raw
+    return pairs
+
+
+def _slot() -> ctypes.c_void_p:
+    """MuJoCo's ``mjcb_contactfilter``, in the library the bindings loaded."""
+    from mms_twin.plant import _capi
+
+    return ctypes.c_void_p.in_dll(_capi._library(), "mjcb_contactfilter")
+
+
 # ------------------------------------------------------------------ the callback
 
 _lock = threading.Lock()
@@ -246,10 +279,8 @@ def install() -> str:
     with _lock:
         if _callback is not None:
             return _reason if not installed() else ""
-        from mms_twin.plant import _capi
-
         try:
-            slot = ctypes.c_void_p.in_dll(_capi._library(), "mjcb_contactfilter")
+            slot = _slot()
         except (OSError, ValueError) as err:
             _reason = f"MuJoCo's mjcb_contactfilter not found ({err})"
             return _reason
@@ -293,9 +324,7 @@ def installed() -> bool:
     """Whether MuJoCo's ``mjcb_contactfilter`` is the pre-test now (someone may have replaced it)."""
     if _callback is None:
         return False
-    from mms_twin.plant import _capi
-
-    return ctypes.c_void_p.in_dll(_capi._library(), "mjcb_contactfilter").value == _callback.address
+    return _slot().value == _callback.address
 
 
 def uninstall() -> None:
@@ -303,7 +332,5 @@ def uninstall() -> None:
     global _callback, _reason
     with _lock:
         if installed():
-            from mms_twin.plant import _capi
-
-            ctypes.c_void_p.in_dll(_capi._library(), "mjcb_contactfilter").value = None
+            _slot().value = None
         _callback, _reason = None, "not installed"
