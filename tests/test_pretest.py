@@ -113,8 +113,12 @@ def test_a_pair_is_only_dropped_when_its_hulls_are_apart():
     assert dropped > 0 and kept > 0  # random angles: teeth apart and teeth run into each other
 
 
-def test_the_compiled_filter_is_the_reference_rule(installed):
+@pytest.mark.parametrize("override_margin", [None, 4e-4])
+def test_the_compiled_filter_is_the_reference_rule(installed, override_margin):
     model = build_model()
+    if override_margin is not None:  # MuJoCo's contact override: its o_margin for every pair
+        model.opt.enableflags |= mujoco.mjtEnableBit.mjENBL_OVERRIDE
+        model.opt.o_margin = override_margin
     data = mujoco.MjData(model)
     callback = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_int)(
         pretest._callback.address)
@@ -130,7 +134,8 @@ def test_the_compiled_filter_is_the_reference_rule(installed):
                   and not tilted(data, model.geom_bodyid[g1]) and not tilted(data, model.geom_bodyid[g2])):
                 gap = pretest.separation(model.geom_user[g1], pose(data, model.geom_bodyid[g1]),
                                          model.geom_user[g2], pose(data, model.geom_bodyid[g2]))
-                margin = max(model.geom_margin[g1], model.geom_margin[g2])
+                margin = (model.opt.o_margin if model.opt.enableflags & mujoco.mjtEnableBit.mjENBL_OVERRIDE
+                          else max(model.geom_margin[g1], model.geom_margin[g2]))  # fmt: skip
                 expected = int(gap > margin)
                 tooth_pairs += 1
                 dropped += expected
@@ -140,7 +145,7 @@ def test_the_compiled_filter_is_the_reference_rule(installed):
             seen += 1
     assert seen > 1000
     # in a driven mesh most candidate tooth pairs are teeth entering or leaving it
-    assert dropped > 0.5 * tooth_pairs
+    assert dropped > (0.5 if override_margin is None else 0.2) * tooth_pairs
 
 
 def test_the_twin_steps_to_the_same_bits_with_and_without_it():
@@ -270,7 +275,7 @@ def test_constants_that_disagree_keep_it_out(monkeypatch):
     from mms_twin.plant import _pretest_kernel
 
     pretest.uninstall()
-    monkeypatch.setattr(_pretest_kernel, "constants", lambda: (3, 0, 0))
+    monkeypatch.setattr(_pretest_kernel, "constants", lambda: (3, 0, 0, 0))
     reason = pretest.install()
     assert "disagrees with mujoco.introspect's layout or pretest.py" in reason and not pretest.installed()
     pretest.uninstall()

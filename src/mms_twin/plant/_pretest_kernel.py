@@ -5,32 +5,44 @@ numba function of the raw ``mjModel*``/``mjData*`` (compiled to a C callback by
 The struct offsets are module constants, compiled in: numba caches the callback, and a cache
 made under another MuJoCo would carry that MuJoCo's offsets (or one made before an edit of
 pretest.py's constants, a file numba does not watch for this one), so ``install`` asks the
-compiled callback for them (``g1 = -1``) and recompiles it uncached when they differ.
+compiled callback for them (``g1 = -1``) and, when they differ, drops that cache entry and
+compiles it again.
 """
 
 from __future__ import annotations
 
 import math
 
+import mujoco
+
 from mms_twin.plant._capi import load_f64, load_i32, load_ptr, struct_layout
 from mms_twin.plant.pretest import HEADER, MAGIC, TILT
 
 LAYOUT_NAMES = ("nuser_geom", "geom_contype", "geom_conaffinity", "geom_bodyid", "geom_margin",
-                 "geom_user", "xpos", "xmat")  # fmt: skip
+                 "geom_user", "opt.enableflags", "opt.o_margin", "xpos", "xmat")  # fmt: skip
+"""The fields the callback reads: mjModel's (the first eight; ``opt.``: in its mjOption) and
+mjData's."""
+OVERRIDE = int(mujoco.mjtEnableBit.mjENBL_OVERRIDE)
+"""``opt.enableflags`` bit of MuJoCo's contact override: its ``o_margin`` is then every pair's
+margin."""
 
 
 def constants() -> tuple[int, ...]:
-    """:data:`HEADER`, MAGIC − 2**40 and TILT·1e15 as integers, as :func:`pretest` reports them."""
-    return HEADER, int(MAGIC - 1099511627776.0), int(round(TILT * 1e15))
+    """:data:`HEADER`, MAGIC − 2**40, TILT·1e15 and :data:`OVERRIDE` as integers, as
+    :func:`pretest` reports them."""
+    return HEADER, int(MAGIC - 1099511627776.0), int(round(TILT * 1e15)), OVERRIDE
 
 
 def offsets() -> tuple[int, ...]:
-    """Byte offsets of :data:`LAYOUT_NAMES` in this MuJoCo's mjModel (first six) and mjData."""
-    model, data = struct_layout("mjModel"), struct_layout("mjData")
-    return tuple(model[n] for n in LAYOUT_NAMES[:6]) + tuple(data[n] for n in LAYOUT_NAMES[6:])
+    """Byte offsets of :data:`LAYOUT_NAMES` in this MuJoCo's mjModel (first eight) and mjData."""
+    model, option, data = struct_layout("mjModel"), struct_layout("mjOption"), struct_layout("mjData")
+    return (tuple(model[n] for n in LAYOUT_NAMES[:6])
+            + tuple(model["opt"] + option[n.removeprefix("opt.")] for n in LAYOUT_NAMES[6:8])
+            + tuple(data[n] for n in LAYOUT_NAMES[8:]))  # fmt: skip
 
 
-(_M_NUSER_GEOM, _M_CONTYPE, _M_CONAFFINITY, _M_BODYID, _M_MARGIN, _M_USER, _D_XPOS, _D_XMAT) = offsets()
+(_M_NUSER_GEOM, _M_CONTYPE, _M_CONAFFINITY, _M_BODYID, _M_MARGIN, _M_USER, _M_ENABLEFLAGS, _M_O_MARGIN,
+ _D_XPOS, _D_XMAT) = offsets()  # fmt: skip
 
 
 def pretest(m, d, g1, g2):  # type: ignore[no-untyped-def]
@@ -40,8 +52,9 @@ def pretest(m, d, g1, g2):  # type: ignore[no-untyped-def]
     if g1 < 0:
         # what was compiled in: the offsets, then the row layout and tolerances (constants()),
         # which live in pretest.py, a file numba's cache of this one does not watch
-        compiled_in = (_M_NUSER_GEOM, _M_CONTYPE, _M_CONAFFINITY, _M_BODYID, _M_MARGIN, _M_USER, _D_XPOS, _D_XMAT,
-                       HEADER, int(MAGIC - 1099511627776.0), int(round(TILT * 1e15)))  # fmt: skip
+        compiled_in = (_M_NUSER_GEOM, _M_CONTYPE, _M_CONAFFINITY, _M_BODYID, _M_MARGIN, _M_USER, _M_ENABLEFLAGS,
+                       _M_O_MARGIN, _D_XPOS, _D_XMAT, HEADER, int(MAGIC - 1099511627776.0),
+                       int(round(TILT * 1e15)), OVERRIDE)  # fmt: skip
         return compiled_in[g2] if 0 <= g2 < len(compiled_in) else -1
     contype, conaffinity = load_ptr(m + _M_CONTYPE), load_ptr(m + _M_CONAFFINITY)
     if not ((load_i32(contype + 4 * g1) & load_i32(conaffinity + 4 * g2))
@@ -68,8 +81,12 @@ def pretest(m, d, g1, g2):  # type: ignore[no-untyped-def]
         if (abs(load_f64(mat + 16)) > TILT or abs(load_f64(mat + 40)) > TILT
                 or abs(load_f64(mat + 48)) > TILT or abs(load_f64(mat + 56)) > TILT):  # fmt: skip
             return 0
-    margin_ptr = load_ptr(m + _M_MARGIN)
-    limit = max(load_f64(margin_ptr + 8 * g1), load_f64(margin_ptr + 8 * g2))
+    # MuJoCo makes a contact below the pair's margin: the larger geom margin, or the override's
+    if load_i32(m + _M_ENABLEFLAGS) & OVERRIDE:
+        limit = load_f64(m + _M_O_MARGIN)
+    else:
+        margin_ptr = load_ptr(m + _M_MARGIN)
+        limit = max(load_f64(margin_ptr + 8 * g1), load_f64(margin_ptr + 8 * g2))
     for side in range(2):
         if side == 0:
             row, mat, pos, k = row1, mat1, xpos + 24 * b1, k1

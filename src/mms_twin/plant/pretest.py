@@ -14,7 +14,8 @@ conaffinity rule. :func:`install` puts a compiled callback there
    written by :func:`write_polygons`; none in any other model) on bodies whose z axis is the
    world's (off-axis terms of ``xmat`` below :data:`TILT`, true of a gear turning on its
    hinge), drops the pair when a separating axis of the two polygons shows them further apart
-   than the pair's margin.
+   than the pair's margin (the larger geom margin, or MuJoCo's override ``o_margin`` when the
+   override is on).
 
 Each polygon encloses its tooth's convex hull projected along the body's z axis: the supporting
 lines of hull edges no more than :data:`MAX_TURN` apart in direction, so every hull vertex lies
@@ -28,8 +29,8 @@ contact; the contacts, their order and every step's bits are those without the p
 The callback is process-global (MuJoCo has one ``mjcb_contactfilter``): other models stepped in
 the process go through rule 1 alone, which is what MuJoCo does without it. It is not installed
 over a callback someone else installed. Its struct offsets are compiled in and cached by numba,
-so :func:`install` first asks the compiled code for them (``g1 = -1``) and recompiles it
-uncached if this MuJoCo lays its structs out otherwise.
+so :func:`install` checks them against the bindings, asks the compiled code for the ones it
+holds (``g1 = -1``) and compiles it again if this MuJoCo lays its structs out otherwise.
 """
 
 from __future__ import annotations
@@ -240,6 +241,7 @@ def _compiled(cache: bool) -> Any:
 
 _CHECK_XML = """
 <mujoco>
+  <option o_margin="0.0123"><flag override="enable"/></option>
   <size nuser_geom="3"/>
   <worldbody>
     <body pos="0 0 0.1"><joint type="hinge" axis="0 0 1"/><geom size="0.05" user="1 2 3" margin="0.001"/></body>
@@ -254,16 +256,22 @@ def _check_offsets(expected: tuple[int, ...]) -> str:
     array's address, ``nuser_geom`` against its value; else what disagrees."""
     model = mujoco.MjModel.from_xml_string(_CHECK_XML)
     data = mujoco.MjData(model)
-    arrays = (model.geom_contype, model.geom_conaffinity, model.geom_bodyid, model.geom_margin,
-              model.geom_user, data.xpos, data.xmat)  # fmt: skip
-    bases = (model._address,) * 5 + (data._address,) * 2
-    if ctypes.c_int64.from_address(model._address + expected[0]).value != model.nuser_geom:
-        return "the pre-test's mjModel.nuser_geom offset disagrees with the bindings"
     from mms_twin.plant._pretest_kernel import LAYOUT_NAMES
 
-    for name, offset, base, array in zip(LAYOUT_NAMES[1:], expected[1:], bases, arrays, strict=True):
-        if ctypes.c_void_p.from_address(base + offset).value != array.ctypes.data:
-            return f"the pre-test's {name} offset disagrees with the bindings"
+    m, d = model._address, data._address
+    scalars = (
+        (0, ctypes.c_int64.from_address(m + expected[0]).value, model.nuser_geom),
+        (6, ctypes.c_int.from_address(m + expected[6]).value, model.opt.enableflags),
+        (7, ctypes.c_double.from_address(m + expected[7]).value, model.opt.o_margin),
+    )
+    for i, seen, held in scalars:
+        if seen != held:
+            return f"the pre-test's {LAYOUT_NAMES[i]} offset disagrees with the bindings"
+    arrays = ((1, m, model.geom_contype), (2, m, model.geom_conaffinity), (3, m, model.geom_bodyid),
+              (4, m, model.geom_margin), (5, m, model.geom_user), (8, d, data.xpos), (9, d, data.xmat))  # fmt: skip
+    for i, base, array in arrays:
+        if ctypes.c_void_p.from_address(base + expected[i]).value != array.ctypes.data:
+            return f"the pre-test's {LAYOUT_NAMES[i]} offset disagrees with the bindings"
     return ""
 
 
