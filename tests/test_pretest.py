@@ -29,10 +29,6 @@ def pose(data, body):
     return (data.xpos[body, 0], data.xpos[body, 1], x[0], x[1], x[3], x[4])
 
 
-def tilted(data, body):
-    return np.max(np.abs(data.xmat[body][[2, 5, 6, 7]])) > pretest.TILT
-
-
 candidates = pretest.candidate_pairs
 
 
@@ -127,20 +123,10 @@ def test_the_compiled_filter_is_the_reference_rule(installed, override_margin):
     for _ in range(300):
         mujoco.mj_step(model, data)
         for g1, g2 in candidates(model, data):
-            ct, ca = model.geom_contype, model.geom_conaffinity
-            if not ((ct[g1] & ca[g2]) or (ct[g2] & ca[g1])):
-                expected = 1
-            elif (model.geom_user[g1, 0] == pretest.MAGIC and model.geom_user[g2, 0] == pretest.MAGIC
-                  and not tilted(data, model.geom_bodyid[g1]) and not tilted(data, model.geom_bodyid[g2])):
-                gap = pretest.separation(model.geom_user[g1], pose(data, model.geom_bodyid[g1]),
-                                         model.geom_user[g2], pose(data, model.geom_bodyid[g2]))
-                margin = (model.opt.o_margin if model.opt.enableflags & mujoco.mjtEnableBit.mjENBL_OVERRIDE
-                          else max(model.geom_margin[g1], model.geom_margin[g2]))  # fmt: skip
-                expected = int(gap > margin)
+            expected = int(pretest.drops(model, data, g1, g2))
+            if model.geom_user[g1, 0] == pretest.MAGIC and model.geom_user[g2, 0] == pretest.MAGIC:
                 tooth_pairs += 1
                 dropped += expected
-            else:
-                expected = 0
             assert callback(model._address, data._address, g1, g2) == expected
             seen += 1
     assert seen > 1000

@@ -4,7 +4,7 @@
 
 Over the reversing drive (every motor at ±2.5 N·m, reversed every 0.1 s) it prints the geom
 pairs per step that reach MuJoCo's contact filter, the share of them the pre-test drops (its
-numpy reference, ``pretest.separation``, on the candidates a recording filter sees), whether the
+numpy reference, ``pretest.drops``, on the candidates a recording filter sees), whether the
 drive ends in the same state bit for bit with and without it, and the thread CPU time of the
 drive both ways (best of ``--repeats``, alternated) (docs/plant.md, "Speed levers").
 """
@@ -45,14 +45,8 @@ def drive(model: mujoco.MjModel, seconds: float, on: bool, count: bool = False) 
 
 def _count(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[int, int]:
     pairs = pretest.candidate_pairs(model, data)
-    dropped = 0
-    for g1, g2 in pairs:
-        if model.geom_user[g1, 0] == pretest.MAGIC and model.geom_user[g2, 0] == pretest.MAGIC:
-            b1, b2 = model.geom_bodyid[g1], model.geom_bodyid[g2]
-            pose = [(data.xpos[b, 0], data.xpos[b, 1], *data.xmat[b][[0, 1, 3, 4]]) for b in (b1, b2)]
-            gap = pretest.separation(model.geom_user[g1], pose[0], model.geom_user[g2], pose[1])
-            dropped += gap > max(model.geom_margin[g1], model.geom_margin[g2])
-    return len(pairs), dropped
+    return len(pairs), sum(pretest.drops(model, data, g1, g2) for g1, g2 in pairs
+                           if model.geom_user[g1, 0] == pretest.MAGIC and model.geom_user[g2, 0] == pretest.MAGIC)
 
 
 def main() -> None:

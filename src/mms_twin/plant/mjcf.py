@@ -32,8 +32,8 @@ import mujoco
 import numpy as np
 
 from mms_twin.interface import LOAD_NAME, MOTOR_NAMES
-from mms_twin.plant.geometry import GearTrainSpec
 from mms_twin.plant import pretest
+from mms_twin.plant.geometry import GearTrainSpec
 
 DEFAULT_MODEL_PATH: Path = Path("models") / "mms4.xml"
 """The generated copy of the default model for the MuJoCo viewer, relative to the working

@@ -36,6 +36,7 @@ holds (``g1 = -1``) and compiles it again if this MuJoCo lays its structs out ot
 from __future__ import annotations
 
 import ctypes
+import functools
 import math
 import threading
 from typing import Any
@@ -45,7 +46,7 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
-    "HEADER", "MAGIC", "MAX_TURN", "MAX_VERTICES", "USER_SIZE", "candidate_pairs", "install", "installed",
+    "HEADER", "MAGIC", "MAX_TURN", "MAX_VERTICES", "USER_SIZE", "candidate_pairs", "drops", "install", "installed",
     "polygon_rows", "separation", "superset_polygon", "uninstall", "write_polygons",
 ]
 
@@ -188,6 +189,26 @@ def separation(row_a: npt.ArrayLike, pose_a: npt.ArrayLike, row_b: npt.ArrayLike
     return best
 
 
+def drops(model: mujoco.MjModel, data: mujoco.MjData, g1: int, g2: int) -> bool:
+    """Whether the pre-test drops the pair (g1, g2) at ``data``'s state: the compiled rule
+    (module docstring) in plain numpy, through :func:`separation` (a reference for the tests
+    and tools/tooth_pair_pretest.py)."""
+    contype, conaffinity = model.geom_contype, model.geom_conaffinity
+    if not ((contype[g1] & conaffinity[g2]) or (contype[g2] & conaffinity[g1])):
+        return True
+    if model.nuser_geom < HEADER + 15 or model.geom_user[g1, 0] != MAGIC or model.geom_user[g2, 0] != MAGIC:
+        return False
+    bodies = model.geom_bodyid[g1], model.geom_bodyid[g2]
+    if any(np.max(np.abs(data.xmat[b][[2, 5, 6, 7]])) > TILT for b in bodies):
+        return False
+    if model.opt.enableflags & mujoco.mjtEnableBit.mjENBL_OVERRIDE:
+        margin = model.opt.o_margin
+    else:
+        margin = max(model.geom_margin[g1], model.geom_margin[g2])
+    poses = [(data.xpos[b, 0], data.xpos[b, 1], *data.xmat[b][[0, 1, 3, 4]]) for b in bodies]
+    return separation(model.geom_user[g1], poses[0], model.geom_user[g2], poses[1]) > margin
+
+
 def candidate_pairs(model: mujoco.MjModel, data: mujoco.MjData) -> list[tuple[int, int]]:
     """The geom pairs MuJoCo's broad and mid phase hand to the contact filter at ``data``'s
     state (a diagnostic: ``mj_collision`` with a Python filter that records them and applies
@@ -214,8 +235,10 @@ def candidate_pairs(model: mujoco.MjModel, data: mujoco.MjData) -> list[tuple[in
     return pairs
 
 
+@functools.lru_cache(maxsize=1)
 def _slot() -> ctypes.c_void_p:
-    """MuJoCo's ``mjcb_contactfilter``, in the library the bindings loaded."""
+    """MuJoCo's ``mjcb_contactfilter``, in the library the bindings loaded (found once: every
+    twin's construction asks whether the pre-test is still installed)."""
     from mms_twin.plant import _capi
 
     return ctypes.c_void_p.in_dll(_capi._library(), "mjcb_contactfilter")

@@ -48,12 +48,12 @@ from mms_twin._jit import njit
 
 from mms_twin.interface import LOAD_NAME, MOTOR_NAMES
 from mms_twin.interface import N_MOTORS, Measurement
+from mms_twin.plant import pretest
 from mms_twin.plant.base import PlantDivergedError, PlantState
 from mms_twin.plant.disturbance import Disturbance, DisturbanceSpec
 from mms_twin.plant.friction import FrictionSpec, explicit_timestep_limit, friction_kernel, pack
 from mms_twin.plant.geometry import GearTrainSpec
 from mms_twin.plant.mjcf import LOAD_BODY, PINION_BODIES, build_model
-from mms_twin.plant import pretest
 from mms_twin.plant.sensors import Encoders, SensorSpec
 from mms_twin.plant.substep import LongStepper, gap_state, long_step_contact, long_step_rule
 
