@@ -6,7 +6,7 @@
     <flag multiccd="disable" diagexact="enable"/>
   </option>
 
-  <size nuser_geom="82"/>
+  <size nuser_geom="405"/>
 
   <statistic extent="0.5" center="0 0 0"/>
 

@@ -508,8 +508,8 @@ def test_help_works_for_every_subcommand(command, capsys):
 
 
 def test_bench_runs_briefly_and_prints_ratios():
-    code, stdout, _ = cli("bench", "--seconds", "0.05")
-    assert code == 0
+    code, stdout, stderr = cli("bench", "--seconds", "0.05")
+    assert code == 0, stderr
     assert "closed loop" in stdout
 
 

@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 
 from mms_twin.interface import LOAD_NAME, MOTOR_NAMES
-from mms_twin.plant import pretest
+from mms_twin.plant import narrow, pretest
 from mms_twin.plant.geometry import GearTrainSpec
 
 DEFAULT_MODEL_PATH: Path = Path("models") / "mms4.xml"
@@ -109,9 +109,9 @@ def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
     spec.stat.center = [0.0, 0.0, 0.0]
     spec.stat.extent = 0.5
 
-    # Room in every geom's user row for its tooth-pair pre-test polygon (plant/pretest.py),
-    # written after compiling, from the compiled meshes.
-    spec.nuser_geom = pretest.USER_SIZE
+    # Room in every geom's user row for its tooth-pair pre-test polygon (plant/pretest.py) and
+    # its exact polygon (plant/narrow.py), written after compiling, from the compiled meshes.
+    spec.nuser_geom = narrow.USER_SIZE
 
     spec.add_numeric(name="gear_ratio", data=[g.gear_ratio])
     spec.add_numeric(name="backlash", data=[g.backlash_angle])
@@ -204,18 +204,24 @@ def build_model(geometry: GearTrainSpec | None = None) -> mujoco.MjModel:
 
     Each is a copy (``mj_copyModel``, ~0.3 ms) of one model compiled once per geometry in this
     process (~7 ms): a sweep's runs mostly share their geometry, and the copy has the same bits.
+    Installs the exact tooth-pair narrow phase (plant/narrow.py) if it is not yet.
     """
-    return copy.copy(_compiled(GearTrainSpec() if geometry is None else geometry))
+    model = copy.copy(_compiled(GearTrainSpec() if geometry is None else geometry))
+    # Its teeth collide through the exact tooth-pair narrow phase (process-global, once): the
+    # twin's physics is that of this model stepped anywhere in the process, raw or not.
+    narrow.install()
+    return model
 
 
 @functools.lru_cache(maxsize=8)
 def _compiled(geometry: GearTrainSpec) -> mujoco.MjModel:
     """The compiled model of ``geometry``, never handed out (:func:`build_model` copies it),
-    its teeth carrying their pre-test polygons (plant/pretest.py)."""
+    its teeth carrying their pre-test and exact polygons (plant/pretest.py, plant/narrow.py)."""
     model = build_spec(geometry).compile()
     teeth = [g for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH
              and (model.geom_contype[g] or model.geom_conaffinity[g])]  # fmt: skip
     pretest.write_polygons(model, teeth)
+    narrow.write_polygons(model, teeth)
     return model
 
 

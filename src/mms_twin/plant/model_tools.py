@@ -164,22 +164,24 @@ def bare_physics_rate(
     seconds: float = 2.0,
     torque: float = 2.5,
     model: mujoco.MjModel | None = None,
-    pretest: bool = True,
+    hooks: bool = True,
 ) -> dict[str, float]:
     """Bare ``mj_step`` rate of the twin under reversing drive (no Python per step).
 
     Four motors, square-wave torque ±``torque`` N·m at 1, 3.3, 8.7 and 20 Hz, applied in 1 ms
     blocks of ``mj_step(nstep=...)`` so the Python overhead is negligible. ``model`` (a compiled
     gear train with the contract's names, e.g. :func:`mms_twin.plant.mjcf.baseline_model`)
-    replaces the one built from ``geometry``. With ``pretest`` the tooth-pair pre-test is
-    installed first, as a twin installs it (plant/pretest.py; a model without its polygons is
-    stepped as MuJoCo steps it). Returns ``{"steps_per_second", "real_time_factor",
+    replaces the one built from ``geometry``. With ``hooks`` the tooth-pair pre-test and the
+    exact narrow phase are installed first, as a twin installs them (plant/pretest.py,
+    plant/narrow.py; a model without their polygons is stepped as MuJoCo steps it); without,
+    whatever is installed stays. Returns ``{"steps_per_second", "real_time_factor",
     "physics_timestep", "seconds", "mean_contacts"}``.
     """
-    if pretest:
-        from mms_twin.plant import pretest as pair_pretest
+    if hooks:
+        from mms_twin.plant import narrow, pretest
 
-        pair_pretest.install()
+        pretest.install()
+        narrow.install()
     if model is None:
         model = build_model(GearTrainSpec() if geometry is None else geometry)
     dt = float(model.opt.timestep)

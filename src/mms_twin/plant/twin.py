@@ -48,7 +48,7 @@ from mms_twin._jit import njit
 
 from mms_twin.interface import LOAD_NAME, MOTOR_NAMES
 from mms_twin.interface import N_MOTORS, Measurement
-from mms_twin.plant import pretest
+from mms_twin.plant import narrow, pretest
 from mms_twin.plant.base import PlantDivergedError, PlantState
 from mms_twin.plant.disturbance import Disturbance, DisturbanceSpec
 from mms_twin.plant.friction import FrictionSpec, explicit_timestep_limit, friction_kernel, pack
@@ -336,6 +336,10 @@ class TwinPlant:
         # run are the same without it (plant/pretest.py).
         self.pretest_reason = pretest.install()
         """Why MuJoCo's narrow phase runs without the tooth-pair pre-test ("" when it runs with)."""
+        # A pair of teeth is collided as two polygons, exactly, instead of by MuJoCo's 3D GJK/EPA
+        # on their hulls: the same contacts to ~1e-16 m, half a step's work (plant/narrow.py).
+        self.narrow_reason = narrow.install()
+        """Why tooth pairs go through MuJoCo's own narrow phase ("" when through plant/narrow.py)."""
         self._warm_up()
 
     def _init_compiled_period(self, wanted: bool) -> None:
