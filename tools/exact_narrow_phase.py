@@ -6,7 +6,8 @@ Over the reversing drive (every motor at ±2.5 N·m, reversed every 0.1 s) it pr
 tenth step, whether both narrow phases find the same contact pairs at that state, and the
 largest differences in depth, position (in the gear plane) and normal; then the thread CPU
 time of the drive with each (best of ``--repeats``, alternated), the tooth-pair pre-test
-installed in both (docs/plant.md, "Speed levers").
+installed in both, and that of the model before issue 15 (``mjcf.baseline_model``) as MuJoCo
+alone steps it, with every round's ratio (docs/plant.md, "Speed levers").
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import mujoco
 import numpy as np
 
 from mms_twin.plant import narrow, pretest
-from mms_twin.plant.mjcf import build_model
+from mms_twin.plant.mjcf import baseline_model, build_model
 
 
 def use(exact: bool) -> None:
@@ -57,8 +58,10 @@ def agreement(model: mujoco.MjModel, seconds: float) -> str:
             f"depth {worst[0]:.1e} m, position {worst[1]:.1e} m, normal {worst[2]:.1e}")  # fmt: skip
 
 
-def drive_cpu(model: mujoco.MjModel, seconds: float, exact: bool) -> float:
-    use(exact)
+def drive_cpu(model: mujoco.MjModel, seconds: float, exact: bool | None) -> float:
+    """Thread CPU s of the drive; ``exact`` None leaves the collision hooks as they are."""
+    if exact is not None:
+        use(exact)
     data = mujoco.MjData(model)
     steps = round(0.1 / model.opt.timestep)
     start = time.thread_time()
@@ -76,12 +79,20 @@ def main() -> None:
     assert pretest.install() == ""
     model = build_model()
     print(agreement(model, args.seconds))
-    best = {False: np.inf, True: np.inf}
+    before = baseline_model()
+    best = {"mujoco": np.inf, "exact": np.inf, "before": np.inf}
+    rounds = []
     for _ in range(args.repeats):
-        for exact in (False, True):
-            best[exact] = min(best[exact], drive_cpu(model, args.seconds, exact))
-    print(f"{args.seconds:g} s of drive, thread CPU: MuJoCo's narrow phase {best[False]:.3f} s, exact {best[True]:.3f} s"
-          f" ({best[False] / best[True]:.2f}x)")  # fmt: skip
+        times = {"mujoco": drive_cpu(model, args.seconds, False), "exact": drive_cpu(model, args.seconds, True)}
+        narrow.uninstall()
+        pretest.uninstall()
+        times["before"] = drive_cpu(before, args.seconds, None)
+        assert pretest.install() == ""
+        rounds.append(times["before"] / times["exact"])
+        best = {k: min(best[k], times[k]) for k in best}
+    print(f"{args.seconds:g} s of drive, thread CPU: MuJoCo's narrow phase {best['mujoco']:.3f} s, exact {best['exact']:.3f} s"
+          f" ({best['mujoco'] / best['exact']:.2f}x); the model before issue 15, MuJoCo alone, {best['before']:.3f} s"
+          f" ({best['before'] / best['exact']:.2f}x; per round {', '.join(f'{r:.2f}' for r in rounds)})")  # fmt: skip
     use(True)
 
 

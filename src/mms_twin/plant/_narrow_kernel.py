@@ -105,7 +105,7 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
     # vertex along an edge normal moves forward round it as the normals turn (rotating
     # calipers), so each side costs ~3 (k1 + k2) dot products instead of k1·k2.
     best = -math.inf
-    best_side, best_nx, best_ny, best_vx, best_vy = 0, 0.0, 0.0, 0.0, 0.0
+    best_side, best_ex, best_ey, best_vx, best_vy = 0, 0.0, 0.0, 0.0, 0.0
     for side in range(2):
         if side == 0:
             poly, mat, pos, k, other, omat, opos, ok = poly1, mat1, pos1, k1, poly2, mat2, pos2, k2
@@ -113,14 +113,18 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
             poly, mat, pos, k, other, omat, opos, ok = poly2, mat2, pos2, k2, poly1, mat1, pos1, k1
         r0, r1, r3, r4 = load_f64(mat), load_f64(mat + 8), load_f64(mat + 24), load_f64(mat + 32)
         o0, o1, o3, o4 = load_f64(omat), load_f64(omat + 8), load_f64(omat + 24), load_f64(omat + 32)
-        px, py = load_f64(pos), load_f64(pos + 8)
-        qx, qy = load_f64(opos), load_f64(opos + 8)
+        dx, dy = load_f64(opos) - load_f64(pos), load_f64(opos + 8) - load_f64(pos + 8)
+        # In this body's frame an edge's normal e and offset c; the other polygon's vertex b
+        # (its body frame) is at Rᵀ(q - p) + RᵀO b, so its height over the edge's line is
+        # (OᵀR e)·b + e·Rᵀ(q - p) - c: one 2x2 product per edge.
+        m00, m01 = o0 * r0 + o3 * r3, o0 * r1 + o3 * r4
+        m10, m11 = o1 * r0 + o4 * r3, o1 * r1 + o4 * r4
+        tx, ty = r0 * dx + r3 * dy, r1 * dx + r4 * dy
         lowest_at = -1
         for e in range(k):
             at = poly + 8 * (EXACT_HEADER + STRIDE * e)
             ex, ey = load_f64(at + 16), load_f64(at + 24)
-            nx, ny = r0 * ex + r1 * ey, r3 * ex + r4 * ey  # the edge normal in the world
-            mx, my = o0 * nx + o3 * ny, o1 * nx + o4 * ny  # and in the other body's frame
+            mx, my = m00 * ex + m01 * ey, m10 * ex + m11 * ey
             if lowest_at < 0:
                 lowest = math.inf
                 for j in range(ok):
@@ -138,7 +142,7 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
                     if value >= lowest:
                         break
                     lowest, lowest_at = value, ahead
-            s = nx * qx + ny * qy + lowest - (load_f64(at + 32) + nx * px + ny * py)
+            s = lowest + ex * tx + ey * ty - load_f64(at + 32)
             if s >= 0.0:
                 # not penetrating: no contact without a margin (MuJoCo makes one only below
                 # zero distance); with one, the distance is not the largest separation
@@ -147,13 +151,15 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
             if s > best:
                 vat = other + 8 * (EXACT_HEADER + STRIDE * lowest_at)
                 vx, vy = load_f64(vat), load_f64(vat + 8)
-                best, best_side, best_nx, best_ny = s, side, nx, ny
-                best_vx, best_vy = qx + o0 * vx + o1 * vy, qy + o3 * vx + o4 * vy
+                best, best_side = s, side
+                best_ex, best_ey = r0 * ex + r1 * ey, r3 * ex + r4 * ey  # the normal in the world
+                best_vx, best_vy = load_f64(opos) + o0 * vx + o1 * vy, load_f64(opos + 8) + o3 * vx + o4 * vy
     if z_high - z_low <= -best:
         # the faces overlap along z by less than the depth in the plane: not a flank contact
         return _fallback(m, d, con, g1, g2, margin)
     # The deepest vertex v of the other polygon lies -best inside this one's edge: the witness
     # points are v and v - best·n, the contact midway, its normal from geom 1 to geom 2.
+    best_nx, best_ny = best_ex, best_ey
     if best_side == 1:
         best_nx, best_ny = -best_nx, -best_ny
         half = -0.5 * best
