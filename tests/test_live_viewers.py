@@ -173,8 +173,10 @@ def test_spawn_without_a_display_gives_up_at_once_and_the_run_goes_on(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert [e["sink"] for e in summary["sink_errors"]] == ["live stream"]
     assert summary["termination"] == "completed"
-    # it was the viewer's own exit that gave it up (not a time-out): its reason is in the line
-    assert "exited at start" in warnings[0], warnings[0]
+    # decided before starting the viewer (it may open its port before it finds no display, a
+    # race a loaded machine loses), not by a time-out: the reason is in the line
+    assert "no display (DISPLAY and WAYLAND_DISPLAY are unset)" in warnings[0], warnings[0]
+    assert "did not open port" not in warnings[0]
 
 
 def test_web_serves_the_viewer_and_the_run_until_interrupted(tmp_path, headless_viewer):

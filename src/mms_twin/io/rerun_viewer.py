@@ -13,6 +13,7 @@ once (no display) is noticed in well under a second instead of after a 30 s flus
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import socket
@@ -101,6 +102,10 @@ def spawn_viewer(*, port: int | None = None, timeout: float = SPAWN_TIMEOUT) -> 
     exe = rerun_executable()
     if exe is None:
         raise ViewerUnavailable("no `rerun` executable next to the interpreter or on PATH (it ships with rerun-sdk)")
+    if sys.platform.startswith("linux") and not any(os.environ.get(v) for v in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")):
+        # The viewer opens its gRPC port before its window, so without a display it may
+        # accept the connection and only then exit: decided here, not by a race.
+        raise ViewerUnavailable("no display (DISPLAY and WAYLAND_DISPLAY are unset); is there a display?")
     port = free_port() if port is None else port
     process = subprocess.Popen(
         [exe, "--port", str(port), "--expect-data-soon"],
