@@ -39,7 +39,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["DeferredKernel", "njit", "numba_module", "register_sources"]
+__all__ = ["DeferredKernel", "checked_cfunc", "njit", "numba_module", "register_sources"]
 
 _BLAS_PROBE = "scipy.linalg.cython_blas"
 """The module numba imports at its CPU-target set-up to learn whether BLAS is there."""
@@ -154,3 +154,27 @@ def njit(*args: Any, **options: Any) -> Any:
     if args:
         raise TypeError("mms_twin._jit.njit takes keyword options only (no signatures)")
     return lambda func: DeferredKernel(func, options)
+
+
+def checked_cfunc(compile_cfunc: Callable[[bool], Any], reported: Callable[[Any], tuple[int, ...]],
+                  expected: tuple[int, ...]) -> Any | None:
+    """A numba ``cfunc`` whose compiled-in constants are ``expected``, or None.
+
+    ``compile_cfunc(cache)`` makes the cfunc (from numba's cache if ``cache``); ``reported(fn)``
+    asks the compiled function for the constants it was compiled with (struct offsets, table
+    sizes). numba keys its cache on the source file only, so an entry compiled under another
+    MuJoCo's struct layout, or before an edit of the constants in another module, loads as if
+    fresh: such an entry is flushed and compiled again into the cache, uncached if the cache
+    cannot be flushed; None if even a fresh compile disagrees.
+    """
+    function = compile_cfunc(True)
+    if reported(function) != expected:
+        flush = getattr(getattr(function, "_cache", None), "flush", None)
+        if flush is not None:
+            flush()
+            function = compile_cfunc(True)
+        if reported(function) != expected:
+            function = compile_cfunc(False)
+        if reported(function) != expected:
+            return None
+    return function

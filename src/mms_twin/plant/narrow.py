@@ -274,6 +274,7 @@ def install() -> str:
         if not convex or slot.value != convex:
             _reason = "MuJoCo's mesh : mesh collision function was replaced by someone else; it is kept"
             return _reason
+        from mms_twin._jit import checked_cfunc
         from mms_twin.plant._narrow_kernel import FALLBACK_SYMBOL, constants, offsets
 
         problem = _check_offsets(offsets())
@@ -293,18 +294,10 @@ def install() -> str:
             def reported(fn: Any) -> tuple[int, ...]:
                 return tuple(fn.ctypes(0, 0, 0, -1, i, 0.0) for i in range(len(expected)))
 
-            function = _compiled(cache=True)
-            if reported(function) != expected:
-                # cached under another MuJoCo's layout (or older constants): compile again
-                flush = getattr(getattr(function, "_cache", None), "flush", None)
-                if flush is not None:
-                    flush()
-                    function = _compiled(cache=True)
-                if reported(function) != expected:
-                    function = _compiled(cache=False)
-                if reported(function) != expected:
-                    _reason = "the compiled narrow phase disagrees with mujoco.introspect's layout or narrow.py"
-                    return _reason
+            function = checked_cfunc(_compiled, reported, expected)  # a stale cache entry compiled again
+            if function is None:
+                _reason = "the compiled narrow phase disagrees with mujoco.introspect's layout or narrow.py"
+                return _reason
         except Exception as err:  # noqa: BLE001 - without it the physics is MuJoCo's own, slower
             _reason = f"the narrow phase did not compile ({type(err).__name__}: {err})"
             return _reason

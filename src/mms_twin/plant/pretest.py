@@ -318,6 +318,7 @@ def install() -> str:
         if slot.value:
             _reason = "another mjcb_contactfilter is installed; it is kept"
             return _reason
+        from mms_twin._jit import checked_cfunc
         from mms_twin.plant._pretest_kernel import constants, offsets
 
         problem = _check_offsets(offsets())
@@ -329,19 +330,10 @@ def install() -> str:
             def reported(cb: Any) -> tuple[int, ...]:
                 return tuple(cb.ctypes(0, 0, -1, i) for i in range(len(expected)))
 
-            callback = _compiled(cache=True)
-            if reported(callback) != expected:
-                # cached under another MuJoCo's layout (or older constants): drop that entry and
-                # compile again, into the cache; uncached if the cache cannot be flushed
-                flush = getattr(getattr(callback, "_cache", None), "flush", None)
-                if flush is not None:
-                    flush()
-                    callback = _compiled(cache=True)
-                if reported(callback) != expected:
-                    callback = _compiled(cache=False)
-                if reported(callback) != expected:
-                    _reason = "the compiled pre-test disagrees with mujoco.introspect's layout or pretest.py"
-                    return _reason
+            callback = checked_cfunc(_compiled, reported, expected)  # a stale cache entry compiled again
+            if callback is None:
+                _reason = "the compiled pre-test disagrees with mujoco.introspect's layout or pretest.py"
+                return _reason
         except Exception as err:  # noqa: BLE001 - without it the physics is the same, only slower
             _reason = f"the pre-test did not compile ({type(err).__name__}: {err})"
             return _reason
