@@ -289,12 +289,24 @@ def _bank_torques(t: float, load_angle: np.ndarray, load_velocity: np.ndarray,
     return np.clip(kp * (ref - load_angle) + kd * (ref_v - load_velocity), -limit, limit)
 
 
-def _process_job(args: tuple[str, float, float, int, float]) -> tuple[np.ndarray, float]:
+def _twin_collision_hooks() -> None:
+    """The tooth-pair pre-test and the exact narrow phase, as every twin steps with them
+    (process-global, idempotent; a model compiled from XML does not install them)."""
+    from mms_twin.plant import narrow, pretest
+
+    pretest.install()
+    narrow.install()
+
+
+def _process_job(args: tuple[Any, float, float, int, float]) -> tuple[np.ndarray, float]:
     """One simulation in its own process (the pool's worker): the bank on one row, mj_step."""
     import mujoco
 
-    xml, seconds, period, substeps, phase = args
-    model = mujoco.MjModel.from_xml_string(xml)
+    from mms_twin.plant.mjcf import build_model
+
+    _twin_collision_hooks()
+    geometry, seconds, period, substeps, phase = args
+    model = build_model(geometry)  # cached per process: the pool's later jobs copy it
     data = mujoco.MjData(model)
     load = int(model.jnt_qposadr[model.joint("load").id])
     load_v = int(model.jnt_dofadr[model.joint("load").id])
@@ -310,8 +322,9 @@ def _process_job(args: tuple[str, float, float, int, float]) -> tuple[np.ndarray
 def batch_throughput(nsim: int, *, seconds: float = 0.5, workers: int = 2) -> dict[str, float]:
     """Simulated seconds per wall second for ``nsim`` twins of the default model under one
     vectorised controller bank: one :class:`mujoco.batch.Batch` on ``workers`` threads against a
-    pool of ``workers`` processes running one simulation each (warm pool: start-up excluded).
-    Also reports whether every batch row equals its single-process run bit for bit."""
+    pool of ``workers`` processes running one simulation each (warm pool: start-up excluded),
+    both with the twin's collision hooks. Also reports whether every batch row equals its
+    single-process run bit for bit."""
     import concurrent.futures
     import multiprocessing
 
@@ -319,10 +332,13 @@ def batch_throughput(nsim: int, *, seconds: float = 0.5, workers: int = 2) -> di
     import mujoco.batch
 
     from mms_twin.plant.geometry import GearTrainSpec
-    from mms_twin.plant.mjcf import to_xml
+    from mms_twin.plant.mjcf import build_model
 
-    xml = to_xml(GearTrainSpec())  # workers compile their own copy: MjModel does not pickle
-    model = mujoco.MjModel.from_xml_string(xml)
+    _twin_collision_hooks()  # the batch's threads step with them too
+    # the twin's model (with the teeth's polygons, which models/mms4.xml does not carry); the
+    # workers build their own from the geometry: MjModel does not pickle
+    geometry = GearTrainSpec()
+    model = build_model(geometry)
     period = 1e-3
     substeps = max(1, round(period / model.opt.timestep))
     phase = np.linspace(0.0, 1.0, nsim)
@@ -340,9 +356,9 @@ def batch_throughput(nsim: int, *, seconds: float = 0.5, workers: int = 2) -> di
 
     ctx = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        list(pool.map(_process_job, [(xml, period, period, substeps, 0.0)] * workers))  # warm up
+        list(pool.map(_process_job, [(geometry, period, period, substeps, 0.0)] * workers))  # warm up
         start = time.perf_counter()
-        results = list(pool.map(_process_job, [(xml, seconds, period, substeps, p) for p in phase]))
+        results = list(pool.map(_process_job, [(geometry, seconds, period, substeps, p) for p in phase]))
         process_wall = time.perf_counter() - start
     identical = all(np.array_equal(q, batch_qpos[i]) for i, (q, _) in enumerate(results))
     return {
