@@ -204,13 +204,22 @@ def build_model(geometry: GearTrainSpec | None = None) -> mujoco.MjModel:
 
     Each is a copy (``mj_copyModel``, ~0.3 ms) of one model compiled once per geometry in this
     process (~7 ms): a sweep's runs mostly share their geometry, and the copy has the same bits.
-    Installs the exact tooth-pair narrow phase (plant/narrow.py) if it is not yet.
+    Installs the twin's collision hooks (:func:`install_collision_hooks`) if they are not yet.
     """
     model = copy.copy(_compiled(GearTrainSpec() if geometry is None else geometry))
-    # Its teeth collide through the exact tooth-pair narrow phase (process-global, once): the
-    # twin's physics is that of this model stepped anywhere in the process, raw or not.
-    narrow.install()
+    # process-global, once: the twin's physics is that of this model stepped anywhere in the
+    # process, raw or not
+    install_collision_hooks()
     return model
+
+
+def install_collision_hooks() -> tuple[str, str]:
+    """Install the twin's two collision hooks, both process-global and idempotent: the tooth-pair
+    pre-test (plant/pretest.py: drops tooth pairs proven apart, same bits) and the exact narrow
+    phase (plant/narrow.py: tooth pairs as polygons, the same contacts to ~1e-16 m). Returns why
+    each is not installed, "" when it is: ``(pre-test, narrow phase)``. Only models carrying
+    the teeth's polygons (:func:`build_model`'s) are stepped any differently."""
+    return pretest.install(), narrow.install()
 
 
 @functools.lru_cache(maxsize=8)

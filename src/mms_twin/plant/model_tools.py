@@ -14,7 +14,7 @@ import numpy as np
 
 from mms_twin.interface import LOAD_NAME, MOTOR_NAMES, N_MOTORS
 from mms_twin.plant.geometry import GearTrainSpec
-from mms_twin.plant.mjcf import DEFAULT_MODEL_PATH, build_model, to_xml
+from mms_twin.plant.mjcf import DEFAULT_MODEL_PATH, build_model, install_collision_hooks, to_xml
 
 
 def export(path: str | Path | None = None, geometry: GearTrainSpec | None = None) -> Path:
@@ -178,10 +178,7 @@ def bare_physics_rate(
     "physics_timestep", "seconds", "mean_contacts"}``.
     """
     if hooks:
-        from mms_twin.plant import narrow, pretest
-
-        pretest.install()
-        narrow.install()
+        install_collision_hooks()
     if model is None:
         model = build_model(GearTrainSpec() if geometry is None else geometry)
     dt = float(model.opt.timestep)

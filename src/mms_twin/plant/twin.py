@@ -48,12 +48,11 @@ from mms_twin._jit import njit
 
 from mms_twin.interface import LOAD_NAME, MOTOR_NAMES
 from mms_twin.interface import N_MOTORS, Measurement
-from mms_twin.plant import narrow, pretest
 from mms_twin.plant.base import PlantDivergedError, PlantState
 from mms_twin.plant.disturbance import Disturbance, DisturbanceSpec
 from mms_twin.plant.friction import FrictionSpec, explicit_timestep_limit, friction_kernel, pack
 from mms_twin.plant.geometry import GearTrainSpec
-from mms_twin.plant.mjcf import LOAD_BODY, PINION_BODIES, build_model
+from mms_twin.plant.mjcf import LOAD_BODY, PINION_BODIES, build_model, install_collision_hooks
 from mms_twin.plant.sensors import Encoders, SensorSpec
 from mms_twin.plant.substep import LongStepper, gap_state, long_step_contact, long_step_rule
 
@@ -332,13 +331,14 @@ class TwinPlant:
         self._reset_done = False
         self._drawn: tuple | None = None  # draw_periods' count and generator states
         self._init_compiled_period(compiled_period)
-        # Tooth pairs proven apart skip MuJoCo's narrow phase; the contacts and every bit of the
-        # run are the same without it (plant/pretest.py).
-        self.pretest_reason = pretest.install()
+        # Tooth pairs proven apart skip MuJoCo's narrow phase (plant/pretest.py, the same bits);
+        # a pair of teeth is collided as two polygons instead of by GJK/EPA on their hulls
+        # (plant/narrow.py, the same contacts to ~1e-16 m). build_model installed both already;
+        # asked again here for the reasons.
+        pretest_reason, narrow_reason = install_collision_hooks()
+        self.pretest_reason = pretest_reason
         """Why MuJoCo's narrow phase runs without the tooth-pair pre-test ("" when it runs with)."""
-        # A pair of teeth is collided as two polygons, exactly, instead of by MuJoCo's 3D GJK/EPA
-        # on their hulls: the same contacts to ~1e-16 m, half a step's work (plant/narrow.py).
-        self.narrow_reason = narrow.install()
+        self.narrow_reason = narrow_reason
         """Why tooth pairs go through MuJoCo's own narrow phase ("" when through plant/narrow.py)."""
         self._warm_up()
 

@@ -289,24 +289,14 @@ def _bank_torques(t: float, load_angle: np.ndarray, load_velocity: np.ndarray,
     return np.clip(kp * (ref - load_angle) + kd * (ref_v - load_velocity), -limit, limit)
 
 
-def _twin_collision_hooks() -> None:
-    """The tooth-pair pre-test and the exact narrow phase, as every twin steps with them
-    (process-global, idempotent; a model compiled from XML does not install them)."""
-    from mms_twin.plant import narrow, pretest
-
-    pretest.install()
-    narrow.install()
-
-
 def _process_job(args: tuple[Any, float, float, int, float]) -> tuple[np.ndarray, float]:
     """One simulation in its own process (the pool's worker): the bank on one row, mj_step."""
     import mujoco
 
     from mms_twin.plant.mjcf import build_model
 
-    _twin_collision_hooks()
     geometry, seconds, period, substeps, phase = args
-    model = build_model(geometry)  # cached per process: the pool's later jobs copy it
+    model = build_model(geometry)  # with the twin's collision hooks; later jobs copy its cache
     data = mujoco.MjData(model)
     load = int(model.jnt_qposadr[model.joint("load").id])
     load_v = int(model.jnt_dofadr[model.joint("load").id])
@@ -334,9 +324,9 @@ def batch_throughput(nsim: int, *, seconds: float = 0.5, workers: int = 2) -> di
     from mms_twin.plant.geometry import GearTrainSpec
     from mms_twin.plant.mjcf import build_model
 
-    _twin_collision_hooks()  # the batch's threads step with them too
-    # the twin's model (with the teeth's polygons, which models/mms4.xml does not carry); the
-    # workers build their own from the geometry: MjModel does not pickle
+    # the twin's model (with the teeth's polygons, which models/mms4.xml does not carry) and its
+    # collision hooks, which the batch's threads step with too; the workers build their own
+    # from the geometry: MjModel does not pickle
     geometry = GearTrainSpec()
     model = build_model(geometry)
     period = 1e-3
