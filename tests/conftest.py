@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import os
+import signal
 
 import numpy as np
 import pytest
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+# The tests that press Ctrl-C on a child (a sweep, a served run) need SIGINT deliverable. A
+# background job of a non-interactive shell (`(python -m pytest &)`) starts with it ignored,
+# and an ignored signal stays ignored in every child (exec resets handlers, not SIG_IGN), so
+# the children would never see it; a handler here gives them the default disposition.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(autouse=True)
