@@ -508,9 +508,18 @@ def test_help_works_for_every_subcommand(command, capsys):
 
 
 def test_bench_runs_briefly_and_prints_ratios():
+    import os
+
+    import mujoco
+
     code, stdout, stderr = cli("bench", "--seconds", "0.05")
     assert code == 0, stderr
     assert "closed loop" in stdout
+    assert "of which the loop (that run without its recording" in stdout  # goal 2's split
+    # the figures say what they were measured with: the ratios move with MuJoCo's version
+    machine = next(line for line in stdout.splitlines() if line.strip().startswith("machine:"))
+    assert f"mujoco {mujoco.__version__}," in machine
+    assert f"{os.cpu_count()} logical cores" in machine
 
 
 def test_bench_refuses_an_unknown_controller_with_exit_2():

@@ -87,8 +87,10 @@ def _recorded_run_against_replay(scenario: Scenario) -> dict[str, float]:
     controller or trace: the physics floor of exactly those contacts; an open-loop replay of
     the torques alone drifts off the run within a second). Best of :data:`REPEATS` each,
     interleaved so both see the same load, in wall time (the issue's figure) and in process
-    CPU time (``cpu_time_s``; on a shared machine far less disturbed by other load). Returns
-    s per tick: ``run_wall``, ``replay_wall``, ``run_cpu``, ``replay_cpu``.
+    CPU time (``cpu_time_s``; on a shared machine far less disturbed by other load). The same
+    run without its recording (``recording=False``: the loop and the trace) splits the gap into
+    the loop's share and the recording's. Returns s per tick: ``run_wall``, ``replay_wall``,
+    ``run_cpu``, ``replay_cpu``, ``loop_wall``, ``loop_cpu``.
     """
     import mujoco
 
@@ -104,9 +106,9 @@ def _recorded_run_against_replay(scenario: Scenario) -> dict[str, float]:
     qpos_adr = np.array([model.jnt_qposadr[j.id] for j in joints], dtype=np.intp)
     dof_adr = np.array([model.jnt_dofadr[j.id] for j in joints], dtype=np.intp)
     substeps = plant.n_substeps
-    def recorded() -> tuple[float, float, dict[str, np.ndarray]]:
+    def recorded(recording: bool = True) -> tuple[float, float, dict[str, np.ndarray]]:
         with tempfile.TemporaryDirectory() as tmp:
-            run = execute(scenario, out_dir=Path(tmp), quiet=True)
+            run = execute(scenario, out_dir=Path(tmp), quiet=True, recording=recording)
         return run.summary["wall_time_s"], run.summary["cpu_time_s"], run.trace
 
     def replay(trace: dict[str, np.ndarray], clock) -> float:
@@ -125,12 +127,13 @@ def _recorded_run_against_replay(scenario: Scenario) -> dict[str, float]:
         return elapsed
 
     recorded()  # compiled kernels, the rerun import and its first sink: not in the figure
-    best = dict.fromkeys(("run_wall", "replay_wall", "run_cpu", "replay_cpu"), np.inf)
+    best = dict.fromkeys(("run_wall", "replay_wall", "run_cpu", "replay_cpu", "loop_wall", "loop_cpu"), np.inf)
     for _ in range(REPEATS):
         wall, cpu, trace = recorded()
+        loop_wall, loop_cpu, _ = recorded(recording=False)
         ticks = max(len(trace["time"]), 1)
         figures = {"run_wall": wall, "run_cpu": cpu, "replay_wall": replay(trace, time.perf_counter),
-                   "replay_cpu": replay(trace, time.process_time)}
+                   "replay_cpu": replay(trace, time.process_time), "loop_wall": loop_wall, "loop_cpu": loop_cpu}
         best = {key: min(best[key], figures[key] / ticks) for key in best}
     return best
 
@@ -160,6 +163,45 @@ def _gym_step_period(scenario: Scenario) -> float | None:
     return best
 
 
+def _cpu_model() -> str:
+    """The processor's name (Linux: /proc/cpuinfo's ``model name``), else what ``platform`` says."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and value.strip():
+                return " ".join(value.split())
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown processor"
+
+
+def machine_line() -> str:
+    """Where the figures come from: the processor, its logical cores and the load average when
+    the bench started (a busy machine explains slow absolute figures), and the versions of
+    what is timed (the ratios move with MuJoCo: docs/plant.md, "MuJoCo versions")."""
+    import os
+    import platform
+    from importlib import metadata
+
+    import mujoco
+
+    def version(dist: str) -> str:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return "not installed"
+
+    try:
+        load = f", load average {os.getloadavg()[0]:.2f} at start"
+    except (AttributeError, OSError):  # not on every platform
+        load = ""
+    return (f"machine: {_cpu_model()}, {os.cpu_count()} logical cores{load}; mujoco {mujoco.__version__}, "
+            f"numba {version('numba')}, rerun-sdk {version('rerun-sdk')}, numpy {np.__version__}, "
+            f"Python {platform.python_version()}")
+
+
 def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     """Measure and format the figures (one run, same process, same load)."""
     from mms_twin.control.bench import tick_cost
@@ -169,6 +211,7 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     from mms_twin.plant.model_tools import bare_physics_rate
     from mms_twin.run.startup import startup_rows
 
+    machine = machine_line()  # the load average before the bench's own load
     with resources.as_file(DEFAULT_SCENARIO) as path:  # child processes: before the load below
         startup = startup_rows(path, repeats=REPEATS)
     scenario = _scenario(seconds, controller)
@@ -237,6 +280,8 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
          f"{period / protocol_period:.2f}x real time"),
         (f"mms-twin run path, {run_seconds:g} s (loop+trace+.rrd)", f"{run_tick * 1e6:.0f} us/tick",
          f"{period / run_tick:.2f}x real time"),
+        ("  the same run without its recording", f"{goal['loop_wall'] * 1e6:.0f} us/tick",
+         f"{period / goal['loop_wall']:.2f}x real time"),
         ("bare mj_step replaying that run", f"{replay_tick * 1e6:.0f} us/period",
          f"{period / replay_tick:.2f}x real time"),
         (f"{controller} tick alone", f"{ctrl_tick * 1e6:.1f} us/tick", f"{ctrl_tick / twin_period:.1%} of a twin period"),
@@ -255,6 +300,7 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         f"mms-twin bench: {seconds:g} s simulated per figure, control period {period * 1e3:g} ms, "
         f"physics timestep {geometry.physics_timestep * 1e3:g} ms ({substeps} substeps); "
         f"best of {REPEATS} runs each",
+        f"  {machine}",
     ]
     lines += [f"  {a:<{width}}  {b:>18}  {c}" for a, b, c in rows]
     lines += [
@@ -266,6 +312,8 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         f"  closed loop / bare physics per control period: {closed_period / bare_period:.2f}",
         f"  run with recording / bare mj_step of that run (issue 15 goal 2): {run_tick / replay_tick:.2f} wall,"
         f" {goal['run_cpu'] / goal['replay_cpu']:.2f} CPU time",
+        f"    of which the loop (that run without its recording / the replay): {goal['loop_wall'] / replay_tick:.2f} wall,"
+        f" {goal['loop_cpu'] / goal['replay_cpu']:.2f} CPU time",
         f"  closed loop / twin plant alone:                {closed_period / twin_period:.2f}",
         f"  closed loop, compiled blocks / protocol path:  {closed_period / protocol_period:.2f}",
         f"  {controller} tick / twin physics period:        {ctrl_tick / twin_period:.3f}",
