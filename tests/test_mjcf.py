@@ -23,7 +23,7 @@ COMMITTED_MODEL = Path(__file__).resolve().parents[1] / DEFAULT_MODEL_PATH  # th
 
 @pytest.fixture(scope="module")
 def model() -> mujoco.MjModel:
-    return build_model(GearTrainSpec())
+    return build_model(GearTrainSpec(), proxies=False)  # every tooth a geom (models/mms4.xml's)
 
 
 def test_committed_model_is_the_generator_default_output() -> None:
@@ -108,7 +108,7 @@ def test_zero_angles_are_mid_gap(model, motor: str) -> None:
 
 def test_geometry_changes_reach_the_model() -> None:
     g = GearTrainSpec(circular_backlash=1.0e-3, load_inertia=2.0, physics_timestep=0.25e-3)
-    m = build_model(g)
+    m = build_model(g, proxies=False)
     assert m.numeric("backlash").data[0] == pytest.approx(g.backlash_angle)
     assert m.opt.timestep == 0.25e-3
     assert m.opt.solver == mujoco.mjtSolver.mjSOL_PGS
@@ -136,16 +136,16 @@ def test_build_model_compiles_once_per_geometry_and_hands_out_copies_of_their_ow
 
     g = GearTrainSpec(circular_backlash=0.7e-3)
     hits = mjcf._compiled.cache_info().hits
-    first, second = build_model(g), build_model(g)
+    first, second = build_model(g, proxies=False), build_model(g, proxies=False)
     assert mjcf._compiled.cache_info().hits >= hits + 1  # the second came from the cache
     assert first is not second
     # same bits as a fresh compile (with the pre-test polygons written, plant/pretest.py)
     assert _saved(first) == _saved(second) == _saved(mjcf._compiled.__wrapped__(g))
     first.opt.timestep = 1e-3  # a caller's edit stays in its copy
     first.geom_friction[:] = 0.0
-    third = build_model(g)
+    third = build_model(g, proxies=False)
     assert third.opt.timestep == g.physics_timestep and third.geom_friction.any()
-    assert _saved(build_model(GearTrainSpec(circular_backlash=0.8e-3))) != _saved(third)
+    assert _saved(build_model(GearTrainSpec(circular_backlash=0.8e-3), proxies=False)) != _saved(third)
 
 
 def test_tooth_contacts_stay_above_the_cut_root_of_the_collision_teeth() -> None:

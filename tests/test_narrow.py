@@ -33,7 +33,7 @@ def test_the_exact_contacts_are_mujocos_over_a_driven_mesh(restored):
     # four pinions driven back and forth through several pitches and two reversals: every
     # sampled state has the same contact pairs in the same order, the same depth and position
     # (to rounding) and the normal to EPA's tolerance; the numpy reference agrees with the kernel
-    model = build_model()
+    model = build_model(proxies=False)
     data = mujoco.MjData(model)
     compared = 0
     for step in range(2400):
@@ -93,7 +93,7 @@ def test_other_meshes_collide_as_mujoco_collides_them(restored):
         runs.append((data.qpos.copy(), data.qvel.copy(), data.ncon))
     assert runs[0][2] > 0 and np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
 
-    model = build_model()
+    model = build_model(proxies=False)
     pinion = model.geom_bodyid[next(g for g in range(model.ngeom) if model.geom_user[g, 0] == narrow.MAGIC)]
     model.body_quat[pinion] = [np.cos(5e-4), np.sin(5e-4), 0.0, 0.0]  # tilted by 1 mrad about x
     data = mujoco.MjData(model)
@@ -113,7 +113,7 @@ def test_with_a_margin_pairs_apart_are_mujocos(restored):
     # distance, which the separating axes do not give): those come from MuJoCo, the same bits;
     # penetrating pairs are the exact ones (MuJoCo's EPA on hulls inflated by the margin is off
     # by up to ~6 % of the depth there; without a margin it agrees to rounding, test above)
-    model = build_model()
+    model = build_model(proxies=False)
     data = mujoco.MjData(model)
     data.ctrl[:] = 2.5
     mujoco.mj_step(model, data, nstep=300)  # loaded meshes, without a margin
@@ -202,7 +202,7 @@ def test_constants_or_offsets_that_disagree_keep_it_out(restored, monkeypatch):
 def test_polygons_are_the_teeth_swept_along_z():
     # every tooth's exact polygon holds its own hull's vertices on its edges (the row is computed
     # once per mesh and moved to each tooth), and its z range is its faces'
-    model = build_model()
+    model = build_model(proxies=False)
     rotation = np.empty(9)
     checked = 0
     for g in range(model.ngeom):

@@ -71,7 +71,7 @@ def test_every_tooth_lies_inside_its_polygon(backlash):
     # that tooth's own hull (mesh vertices placed by the geom's pose), strictly
     from mms_twin.plant.geometry import GearTrainSpec
 
-    model = build_model(GearTrainSpec(circular_backlash=backlash))
+    model = build_model(GearTrainSpec(circular_backlash=backlash), proxies=False)
     rotation = np.empty(9)
     for g in teeth(model):
         mesh = model.geom_dataid[g]
@@ -85,7 +85,7 @@ def test_every_tooth_lies_inside_its_polygon(backlash):
 
 
 def test_a_pair_is_only_dropped_when_its_hulls_are_apart():
-    model = build_model()
+    model = build_model(proxies=False)
     data = mujoco.MjData(model)
     load, pinion = [g for g in teeth(model) if model.geom_bodyid[g] == 1], [
         g for g in teeth(model) if model.geom_bodyid[g] == 2]
@@ -111,7 +111,7 @@ def test_a_pair_is_only_dropped_when_its_hulls_are_apart():
 
 @pytest.mark.parametrize("override_margin", [None, 4e-4])
 def test_the_compiled_filter_is_the_reference_rule(installed, override_margin):
-    model = build_model()
+    model = build_model(proxies=False)
     if override_margin is not None:  # MuJoCo's contact override: its o_margin for every pair
         model.opt.enableflags |= mujoco.mjtEnableBit.mjENBL_OVERRIDE
         model.opt.o_margin = override_margin
@@ -135,7 +135,7 @@ def test_the_compiled_filter_is_the_reference_rule(installed, override_margin):
 
 
 def test_the_twin_steps_to_the_same_bits_with_and_without_it():
-    model = build_model()
+    model = build_model(proxies=False)
     try:
         plain = reversing_drive(model, on=False)
         fast = reversing_drive(model, on=True)
@@ -224,7 +224,7 @@ def test_a_twin_runs_with_it():
 
 
 def test_listing_the_candidates_leaves_the_pretest_installed(installed):
-    model = build_model()
+    model = build_model(proxies=False)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     assert candidates(model, data)

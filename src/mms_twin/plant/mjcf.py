@@ -16,6 +16,10 @@ Collision: every tooth is one convex mesh geom (the extruded involute outline of
 :meth:`GearTrainSpec.collision_profile`: the tooth above the lowest point a mating tip can
 reach); load teeth have contype 1 / conaffinity 2, pinion teeth contype 2 / conaffinity 1, so
 pinions collide with the load gear only. Hubs and shafts are visual (group 1, no collision).
+That is the tooth model, the one ``models/mms4.xml`` holds for raw MuJoCo. The twin steps the
+proxy model where it can (:func:`build_model`, plant/proxy.py): each gear's teeth one hidden box
+geom (group 3) and a ``<numeric>`` of their polygons, drawn by one visual mesh of all its teeth,
+every step the same bits as the tooth model with the twin's collision hooks.
 Solver settings (docs/plant.md, "Contact settings, and why"), kept by the tests: PGS (20
 sweeps), implicitfast, solref time constant = contact_timeconst_factor × timestep (Newton let
 teeth pass through each other in the prototype).
@@ -32,7 +36,7 @@ import mujoco
 import numpy as np
 
 from mms_twin.interface import LOAD_NAME, MOTOR_NAMES
-from mms_twin.plant import narrow, pretest
+from mms_twin.plant import narrow, pretest, proxy
 from mms_twin.plant.geometry import GearTrainSpec
 
 DEFAULT_MODEL_PATH: Path = Path("models") / "mms4.xml"
@@ -54,6 +58,16 @@ def tooth_geom_name(body: str, k: int) -> str:
     return f"{body}_tooth{k:02d}"
 
 
+def proxy_geom_name(body: str) -> str:
+    """Name of the gear proxy of ``body`` in a proxy model (plant/proxy.py), e.g. ``pinion2_teeth``."""
+    return f"{body}_teeth"
+
+
+def proxy_teeth_name(body: str) -> str:
+    """Name of the ``<numeric>`` holding the teeth of ``body`` in a proxy model."""
+    return f"{body}_teeth"
+
+
 def _tooth_mesh_vertices(geometry: GearTrainSpec, side: str) -> list[float]:
     """Extruded collision-tooth outline (:meth:`GearTrainSpec.collision_profile`), flat list of
     xyz (m), z = ±face_width/2."""
@@ -61,6 +75,27 @@ def _tooth_mesh_vertices(geometry: GearTrainSpec, side: str) -> list[float]:
     half = 0.5 * geometry.face_width
     verts = [(x, y, z) for z in (-half, half) for x, y in outline]
     return [float(round(c, 9)) for v in verts for c in v]
+
+
+def _gear_mesh(geometry: GearTrainSpec, side: str) -> tuple[list[float], list[int]]:
+    """A visual mesh of all teeth of a ``side`` gear (pinion: as pinion 0's turned by −azimuth,
+    i.e. tooth 0 at π): each tooth's collision prism (the hull of its extruded outline), with
+    its faces, as flat xyz (m) and vertex-index triples."""
+    outline = pretest._hull(np.asarray(geometry.collision_profile(side), dtype=np.float64))
+    half, k = 0.5 * geometry.face_width, len(outline)
+    angles = geometry.tooth_angles(side) - (geometry.pinion_azimuth(0) if side == "pinion" else 0.0)
+    c, s = np.cos(angles)[:, None], np.sin(angles)[:, None]
+    x, y = outline[:, 0] * c - outline[:, 1] * s, outline[:, 0] * s + outline[:, 1] * c  # (teeth, k)
+    rings = [np.stack([x, y, np.full_like(x, z)], axis=-1) for z in (-half, half)]
+    vertices = np.round(np.concatenate(rings, axis=1), 9)  # (teeth, 2k, 3): bottom ring, top ring
+    j = np.arange(1, k - 1)
+    ends = np.concatenate([np.column_stack([np.zeros_like(j), j + 1, j]),  # bottom fan, facing -z
+                           np.column_stack([np.full_like(j, k), k + j, k + j + 1])])  # top fan
+    a = np.arange(k)
+    b = (a + 1) % k
+    flanks = np.concatenate([np.column_stack([a, b, b + k]), np.column_stack([a, b + k, a + k])])
+    faces = np.concatenate([ends, flanks])[None] + (2 * k * np.arange(len(angles)))[:, None, None]
+    return vertices.ravel().tolist(), faces.ravel().tolist()
 
 
 def _quat_z(angle: float) -> list[float]:
@@ -80,8 +115,11 @@ def _set_inertia(body: mujoco.MjsBody, inertia: float) -> None:
     body.inertia = [0.6 * inertia, 0.6 * inertia, inertia]
 
 
-def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
-    """The gear train as an :class:`mujoco.MjSpec` (uncompiled)."""
+def build_spec(geometry: GearTrainSpec, *, proxies: bool = False) -> mujoco.MjSpec:
+    """The gear train as an :class:`mujoco.MjSpec` (uncompiled): every tooth a convex mesh geom,
+    or with ``proxies`` each gear's teeth one box proxy and a ``<numeric>`` (plant/proxy.py;
+    :func:`_compiled` fills in their rows, and the model is only right with the proxy function
+    installed)."""
     g = geometry
     spec = mujoco.MjSpec()
     spec.modelname = "mms4"
@@ -111,7 +149,7 @@ def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
 
     # Room in every geom's user row for its tooth-pair pre-test polygon (plant/pretest.py) and
     # its exact polygon (plant/narrow.py), written after compiling, from the compiled meshes.
-    spec.nuser_geom = narrow.USER_SIZE
+    spec.nuser_geom = proxy.PROXY_SIZE if proxies else narrow.USER_SIZE
 
     spec.add_numeric(name="gear_ratio", data=[g.gear_ratio])
     spec.add_numeric(name="backlash", data=[g.backlash_angle])
@@ -119,8 +157,13 @@ def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
     spec.add_material(name="load_steel", rgba=[0.55, 0.58, 0.62, 1.0])
     spec.add_material(name="pinion_steel", rgba=[0.80, 0.55, 0.20, 1.0])
     spec.add_material(name="hub", rgba=[0.30, 0.32, 0.35, 1.0])
-    spec.add_mesh(name="load_tooth", uservert=_tooth_mesh_vertices(g, "load"))
-    spec.add_mesh(name="pinion_tooth", uservert=_tooth_mesh_vertices(g, "pinion"))
+    if proxies:
+        for side in ("load", "pinion"):
+            vertices, faces = _gear_mesh(g, side)
+            spec.add_mesh(name=f"{side}_gear", uservert=vertices, userface=faces)
+    else:
+        spec.add_mesh(name="load_tooth", uservert=_tooth_mesh_vertices(g, "load"))
+        spec.add_mesh(name="pinion_tooth", uservert=_tooth_mesh_vertices(g, "pinion"))
 
     world = spec.worldbody
     world.add_light(name="top_light", pos=[0.0, 0.0, 1.5], dir=[0.0, 0.0, -1.0])
@@ -137,13 +180,29 @@ def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
     )
 
     def add_gear(body: mujoco.MjsBody, side: str, angles: np.ndarray, contype: int, conaff: int,
-                 material: str) -> None:
+                 material: str, turn: float = 0.0) -> None:
         body.add_geom(
             name=f"{body.name}_hub", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
             # Visual only: up to where the collision teeth start, so they sit on it.
             size=[g.collision_start_radius(side), 0.5 * g.face_width * 0.98, 0.0],
             contype=0, conaffinity=0, group=1, material="hub", density=0.0,
         )  # fmt: skip
+        if proxies:
+            # the teeth as data (rows written after compiling) and one box holding their tip
+            # circle, hidden (group 3), carrying their contact settings
+            spec.add_numeric(name=proxy_teeth_name(body.name), data=np.zeros(len(angles) * proxy.TOOTH_SIZE))
+            reach = g.tip_radius(side) + 1e-3
+            body.add_geom(
+                name=proxy_geom_name(body.name), type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[reach, reach, 0.5 * g.face_width], contype=contype, conaffinity=conaff, group=3,
+                rgba=[0.0, 0.0, 0.0, 0.0], **contact,
+            )  # fmt: skip
+            # what the teeth look like: one visual mesh (their prisms), turned as this gear's
+            body.add_geom(
+                name=f"{body.name}_gear", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"{side}_gear",
+                quat=_quat_z(turn), contype=0, conaffinity=0, group=0, material=material, density=0.0,
+            )  # fmt: skip
+            return
         for k, angle in enumerate(angles):
             body.add_geom(
                 name=tooth_geom_name(body.name, k), type=mujoco.mjtGeom.mjGEOM_MESH,
@@ -171,7 +230,7 @@ def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
         )  # fmt: skip
         # Tooth angles are measured about +z in the body frame (the body is not rotated).
         add_gear(pinion, "pinion", g.tooth_angles("pinion", i), PINION_CONTYPE,
-                 PINION_CONAFFINITY, "pinion_steel")  # fmt: skip
+                 PINION_CONAFFINITY, "pinion_steel", turn=azimuth)  # fmt: skip
         pinion.add_geom(
             name=f"{body_name}_shaft", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
             size=[0.012, 0.06, 0.0], pos=[0.0, 0.0, -0.06], contype=0, conaffinity=0, group=1,
@@ -198,28 +257,55 @@ def build_spec(geometry: GearTrainSpec) -> mujoco.MjSpec:
     return spec
 
 
-def build_model(geometry: GearTrainSpec | None = None) -> mujoco.MjModel:
+def build_model(geometry: GearTrainSpec | None = None, *, proxies: bool | None = None) -> mujoco.MjModel:
     """The gear train compiled for ``geometry`` (default rig if None): a model of the caller's
     own, which it may edit (then ``mujoco.mj_setConst``).
 
-    Each is a copy (``mj_copyModel``, ~0.3 ms) of one model compiled once per geometry in this
-    process (~7 ms): a sweep's runs mostly share their geometry, and the copy has the same bits.
     Installs the twin's collision hooks (:func:`install_collision_hooks`) if they are not yet.
+    With ``proxies`` None the model is the proxy model (one collision box per gear, its teeth
+    as data, plant/proxy.py: every step the same bits as the tooth model, ~1.5x faster) where
+    :func:`proxy_reason` allows it, else the tooth model (every tooth a mesh geom); True asks
+    for the proxy model (ValueError where it is not allowed), False for the tooth model.
+
+    Each is a copy (``mj_copyModel``, ~0.3 ms) of one model compiled once per geometry in this
+    process (~7 ms, the proxy model ~15 ms): a sweep's runs mostly share their geometry, and
+    the copy has the same bits.
     """
-    model = copy.copy(_compiled(GearTrainSpec() if geometry is None else geometry))
+    g = GearTrainSpec() if geometry is None else geometry
     # process-global, once: the twin's physics is that of this model stepped anywhere in the
     # process, raw or not
     install_collision_hooks()
-    return model
+    reason = proxy_reason(g)
+    if proxies is None:
+        proxies = not reason
+    elif proxies and reason:
+        raise ValueError(f"no proxy model for this geometry: {reason}")
+    return copy.copy(_compiled_proxies(g) if proxies else _compiled(g))
 
 
-def install_collision_hooks() -> tuple[str, str]:
-    """Install the twin's two collision hooks, both process-global and idempotent: the tooth-pair
-    pre-test (plant/pretest.py: drops tooth pairs proven apart, same bits) and the exact narrow
-    phase (plant/narrow.py: tooth pairs as polygons, the same contacts to ~1e-16 m). Returns why
-    each is not installed, "" when it is: ``(pre-test, narrow phase)``. Only models carrying
-    the teeth's polygons (:func:`build_model`'s) are stepped any differently."""
-    return pretest.install(), narrow.install()
+def install_collision_hooks() -> tuple[str, str, str]:
+    """Install the twin's three collision hooks, all process-global and idempotent: the
+    tooth-pair pre-test (plant/pretest.py: drops tooth pairs proven apart, same bits), the
+    exact narrow phase (plant/narrow.py: tooth pairs as polygons, the same contacts to ~1e-16 m)
+    and the gear-proxy function (plant/proxy.py: a gear pair's tooth contacts from one box
+    pair, the same bits as the two before). Returns why each is not installed, "" when it is:
+    ``(pre-test, narrow phase, proxies)``. Only models carrying the teeth's polygons
+    (:func:`build_model`'s) are stepped any differently."""
+    return pretest.install(), narrow.install(), proxy.install()
+
+
+def proxy_reason(geometry: GearTrainSpec | None = None) -> str:
+    """Why :func:`build_model` makes ``geometry``'s tooth model rather than its proxy model, ""
+    when it makes the proxy model: the proxy function not installed, or a contact margin (a
+    pair of teeth apart within it is measured by MuJoCo's 3D narrow phase, on tooth geoms)."""
+    g = GearTrainSpec() if geometry is None else geometry
+    if not proxy.installed():
+        why = proxy.install()
+        if why:
+            return f"the gear-proxy function is not installed ({why})"
+    if g.contact_margin > 0:
+        return f"contact_margin is {g.contact_margin:g} m (> 0)"
+    return ""
 
 
 @functools.lru_cache(maxsize=8)
@@ -231,6 +317,31 @@ def _compiled(geometry: GearTrainSpec) -> mujoco.MjModel:
              and (model.geom_contype[g] or model.geom_conaffinity[g])]  # fmt: skip
     pretest.write_polygons(model, teeth)
     narrow.write_polygons(model, teeth)
+    return model
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_proxies(geometry: GearTrainSpec) -> mujoco.MjModel:
+    """The compiled proxy model of ``geometry`` (plant/proxy.py), never handed out: each gear's
+    ``<numeric>`` holds its teeth's rows of the tooth model (:func:`_compiled`), in tooth order,
+    and its proxy's ``geom_user`` row points at them."""
+    teeth_model = _compiled(geometry)
+    model = build_spec(geometry, proxies=True).compile()
+    g = geometry
+    gears = [(LOAD_BODY, "load", 0)] + [(b, "pinion", i) for i, b in enumerate(PINION_BODIES)]
+    tables = {}
+    for body, side, _ in gears:
+        rows = [teeth_model.geom_user[teeth_model.geom(tooth_geom_name(body, k)).id] for k in range(g.teeth(side))]
+        tables[body] = proxy.tooth_rows(np.array(rows))
+    reach = {side: proxy.reach(tables[body]) for body, side, _ in gears}
+    for body, side, index in gears:
+        numeric = model.numeric(proxy_teeth_name(body))
+        start = int(model.numeric_adr[numeric.id])
+        model.numeric_data[start : start + tables[body].size] = tables[body]
+        model.geom_user[model.geom(proxy_geom_name(body)).id, : proxy.PROXY_SIZE] = proxy.proxy_row(
+            numeric.id, tables[body], float(g.tooth_angles(side, index)[0]),
+            other_reach=reach["pinion" if side == "load" else "load"], centre_distance=g.centre_distance,
+        )  # fmt: skip
     return model
 
 

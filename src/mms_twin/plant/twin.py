@@ -52,7 +52,7 @@ from mms_twin.plant.base import PlantDivergedError, PlantState
 from mms_twin.plant.disturbance import Disturbance, DisturbanceSpec
 from mms_twin.plant.friction import FrictionSpec, explicit_timestep_limit, friction_kernel, pack
 from mms_twin.plant.geometry import GearTrainSpec
-from mms_twin.plant.mjcf import LOAD_BODY, PINION_BODIES, build_model, install_collision_hooks
+from mms_twin.plant.mjcf import LOAD_BODY, PINION_BODIES, build_model, install_collision_hooks, proxy_reason
 from mms_twin.plant.sensors import Encoders, SensorSpec
 from mms_twin.plant.substep import LongStepper, gap_state, long_step_contact, long_step_rule
 
@@ -335,7 +335,9 @@ class TwinPlant:
         # a pair of teeth is collided as two polygons instead of by GJK/EPA on their hulls
         # (plant/narrow.py, the same contacts to ~1e-16 m). build_model installed both already;
         # asked again here for the reasons.
-        pretest_reason, narrow_reason = install_collision_hooks()
+        pretest_reason, narrow_reason, _ = install_collision_hooks()
+        self.proxy_reason = proxy_reason(geometry)  # build_model's rule
+        """Why each tooth of the model is a geom ("" when each gear is one proxy, plant/proxy.py)."""
         self.pretest_reason = pretest_reason
         """Why MuJoCo's narrow phase runs without the tooth-pair pre-test ("" when it runs with)."""
         self.narrow_reason = narrow_reason

@@ -1,0 +1,275 @@
+"""The compiled half of :mod:`mms_twin.plant.proxy`: a gear against a gear, as the tooth pairs
+near their line of centres, as an ``mjfCollision`` of the raw ``mjModel*``/``mjData*``/
+``mjPreContact*`` (compiled to a C function by ``proxy.install``; imports numba, so only a
+twin's construction imports it).
+
+For each pair of gear proxies MuJoCo passes it, the function finds the tooth pairs that can
+touch (each gear's teeth within its window, a few pitches either side of the line of
+centres, then each tooth's bounding circle against the other gear's reach, then the two
+teeth's circles, then the pre-test's polygons) and writes the contact of each penetrating pair by the
+exact narrow phase's arithmetic (``_narrow_kernel.collide``, the same operations in the same
+order), in ascending (tooth of geom 1, tooth of geom 2) order: the order MuJoCo leaves a body
+pair's tooth contacts in when every tooth is a geom. Pairs of other geoms go to MuJoCo's own
+``mjc_BoxBox`` through :data:`FALLBACK_SYMBOL`.
+
+Struct offsets and the row layout are module constants, compiled in and cached by numba, so
+``install`` asks the compiled function for them (``g1 = -1``) as the other hooks do.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from numba import njit, types
+from numba.extending import intrinsic
+
+from mms_twin._jit import register_sources
+from mms_twin.plant._capi import load_f64, load_i32, load_ptr, store_f64, struct_layout
+from mms_twin.plant.proxy import (
+    CIRCLE, EXACT_AT, MAX_CONTACTS, PRETEST_AT, PROXY_MAGIC, PROXY_SIZE, TILT, TOOTH_SIZE,
+)
+
+FALLBACK_SYMBOL = "mms_twin_mjc_boxbox_fallback"
+"""The C symbol the kernel calls for pairs it leaves to MuJoCo (bound to ``mjc_BoxBox``)."""
+
+LAYOUT_NAMES = ("nuser_geom", "geom_bodyid", "geom_user", "geom_margin", "numeric_adr", "numeric_data",
+                "xpos", "xmat", "mjPreContact.dist", "mjPreContact.pos", "mjPreContact.normal",
+                "mjPreContact.tangent", "sizeof(mjPreContact)")  # fmt: skip
+"""What the kernel reads or writes: mjModel's fields (the first six), mjData's, mjPreContact's."""
+
+
+def offsets() -> tuple[int, ...]:
+    """Byte offsets of :data:`LAYOUT_NAMES` in this MuJoCo's structs, then sizeof(mjPreContact)."""
+    model, data, pre = struct_layout("mjModel"), struct_layout("mjData"), struct_layout("mjPreContact")
+    return (tuple(model[n] for n in LAYOUT_NAMES[:6]) + tuple(data[n] for n in LAYOUT_NAMES[6:8])
+            + tuple(pre[n.removeprefix("mjPreContact.")] for n in LAYOUT_NAMES[8:12]) + (pre["__size__"],))  # fmt: skip
+
+
+def constants() -> tuple[int, ...]:
+    """The row layout and tolerances as integers, as :func:`collide` reports them."""
+    return (PROXY_SIZE, TOOTH_SIZE, CIRCLE, PRETEST_AT, EXACT_AT, MAX_CONTACTS,
+            int(PROXY_MAGIC - 1099511627776.0), int(round(TILT * 1e15)))  # fmt: skip
+
+
+(_M_NUSER_GEOM, _M_BODYID, _M_USER, _M_MARGIN, _M_NUMERIC_ADR, _M_NUMERIC_DATA, _D_XPOS, _D_XMAT,
+ _P_DIST, _P_POS, _P_NORMAL, _P_TANGENT, _P_SIZE) = offsets()  # fmt: skip
+
+
+@intrinsic
+def _fallback(typingctx: Any, m: Any, d: Any, con: Any, g1: Any, g2: Any, margin: Any) -> Any:
+    """``mjc_BoxBox(m, d, con, g1, g2, margin)`` through :data:`FALLBACK_SYMBOL`."""
+    from llvmlite import ir
+    from numba.core import cgutils
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        vp = ir.IntType(8).as_pointer()
+        fnty = ir.FunctionType(ir.IntType(32), [vp, vp, vp, ir.IntType(32), ir.IntType(32), ir.DoubleType()])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, FALLBACK_SYMBOL)
+        return builder.call(fn, [builder.inttoptr(args[0], vp), builder.inttoptr(args[1], vp),
+                                 builder.inttoptr(args[2], vp), args[3], args[4], args[5]])  # fmt: skip
+
+    return types.int32(types.intp, types.intp, types.intp, types.int32, types.int32, types.float64), codegen
+
+
+register_sources(_fallback, __file__)
+
+
+@njit(cache=True, inline="always")
+def _apart(row1, mat1, pos1, row2, mat2, pos2, limit):  # type: ignore[no-untyped-def]
+    """Whether the pre-test polygons at ``row1``/``row2`` (pretest.py's row: MAGIC, K, K × 5)
+    are further apart than ``limit``: ``_pretest_kernel.pretest``'s separating-axis loop."""
+    k1, k2 = int(load_f64(row1 + 8)), int(load_f64(row2 + 8))
+    for side in range(2):
+        if side == 0:
+            row, mat, pos, k, other, omat, opos, ok = row1, mat1, pos1, k1, row2, mat2, pos2, k2
+        else:
+            row, mat, pos, k, other, omat, opos, ok = row2, mat2, pos2, k2, row1, mat1, pos1, k1
+        r0, r1 = load_f64(mat), load_f64(mat + 8)
+        r3, r4 = load_f64(mat + 24), load_f64(mat + 32)
+        o0, o1 = load_f64(omat), load_f64(omat + 8)
+        o3, o4 = load_f64(omat + 24), load_f64(omat + 32)
+        px, py = load_f64(pos), load_f64(pos + 8)
+        qx, qy = load_f64(opos), load_f64(opos + 8)
+        for e in range(k):
+            at = row + 8 * (2 + 5 * e)
+            ex, ey = load_f64(at + 16), load_f64(at + 24)
+            nx, ny = r0 * ex + r1 * ey, r3 * ex + r4 * ey
+            mx, my = o0 * nx + o3 * ny, o1 * nx + o4 * ny
+            lowest = math.inf
+            for j in range(ok):
+                vat = other + 8 * (2 + 5 * j)
+                lowest = min(lowest, mx * load_f64(vat) + my * load_f64(vat + 8))
+            if nx * qx + ny * qy + lowest - (load_f64(at + 32) + nx * px + ny * py) > limit:
+                return True
+    return False
+
+
+@njit(cache=True, inline="always")
+def _exact(poly1, mat1, pos1, poly2, mat2, pos2, con):  # type: ignore[no-untyped-def]
+    """The exact contact of two tooth polygons (narrow.py's exact part: K, z range, K × 5) at
+    their bodies' poses, written to ``con``: 1 if written, 0 if they do not penetrate, -1 if
+    their faces overlap along z by less than the depth. ``_narrow_kernel.collide``'s arithmetic
+    after its checks, operation for operation (the contacts are the same bits)."""
+    k1, k2 = int(load_f64(poly1)), int(load_f64(poly2))
+    z_low = max(load_f64(pos1 + 16) + load_f64(poly1 + 8), load_f64(pos2 + 16) + load_f64(poly2 + 8))
+    z_high = min(load_f64(pos1 + 16) + load_f64(poly1 + 16), load_f64(pos2 + 16) + load_f64(poly2 + 16))
+    best = -math.inf
+    best_side, best_ex, best_ey, best_vx, best_vy = 0, 0.0, 0.0, 0.0, 0.0
+    for side in range(2):
+        if side == 0:
+            poly, mat, pos, k, other, omat, opos, ok = poly1, mat1, pos1, k1, poly2, mat2, pos2, k2
+        else:
+            poly, mat, pos, k, other, omat, opos, ok = poly2, mat2, pos2, k2, poly1, mat1, pos1, k1
+        r0, r1, r3, r4 = load_f64(mat), load_f64(mat + 8), load_f64(mat + 24), load_f64(mat + 32)
+        o0, o1, o3, o4 = load_f64(omat), load_f64(omat + 8), load_f64(omat + 24), load_f64(omat + 32)
+        dx, dy = load_f64(opos) - load_f64(pos), load_f64(opos + 8) - load_f64(pos + 8)
+        m00, m01 = o0 * r0 + o3 * r3, o0 * r1 + o3 * r4
+        m10, m11 = o1 * r0 + o4 * r3, o1 * r1 + o4 * r4
+        tx, ty = r0 * dx + r3 * dy, r1 * dx + r4 * dy
+        lowest_at = -1
+        for e in range(k):
+            at = poly + 8 * (3 + 5 * e)
+            ex, ey = load_f64(at + 16), load_f64(at + 24)
+            mx, my = m00 * ex + m01 * ey, m10 * ex + m11 * ey
+            if lowest_at < 0:
+                lowest = math.inf
+                for j in range(ok):
+                    vat = other + 8 * (3 + 5 * j)
+                    value = mx * load_f64(vat) + my * load_f64(vat + 8)
+                    if value < lowest:
+                        lowest, lowest_at = value, j
+            else:
+                vat = other + 8 * (3 + 5 * lowest_at)
+                lowest = mx * load_f64(vat) + my * load_f64(vat + 8)
+                while True:
+                    ahead = lowest_at + 1 if lowest_at + 1 < ok else 0
+                    vat = other + 8 * (3 + 5 * ahead)
+                    value = mx * load_f64(vat) + my * load_f64(vat + 8)
+                    if value >= lowest:
+                        break
+                    lowest, lowest_at = value, ahead
+            s = lowest + ex * tx + ey * ty - load_f64(at + 32)
+            if s >= 0.0:
+                return 0
+            if s > best:
+                vat = other + 8 * (3 + 5 * lowest_at)
+                vx, vy = load_f64(vat), load_f64(vat + 8)
+                best, best_side = s, side
+                best_ex, best_ey = r0 * ex + r1 * ey, r3 * ex + r4 * ey
+                best_vx, best_vy = load_f64(opos) + o0 * vx + o1 * vy, load_f64(opos + 8) + o3 * vx + o4 * vy
+    if z_high - z_low <= -best:
+        return -1
+    best_nx, best_ny = best_ex, best_ey
+    if best_side == 1:
+        best_nx, best_ny = -best_nx, -best_ny
+        half = -0.5 * best
+    else:
+        half = 0.5 * best
+    store_f64(con + _P_DIST, best)
+    store_f64(con + _P_POS, best_vx - half * best_nx)
+    store_f64(con + _P_POS + 8, best_vy - half * best_ny)
+    store_f64(con + _P_POS + 16, 0.5 * (z_low + z_high))
+    store_f64(con + _P_NORMAL, best_nx)
+    store_f64(con + _P_NORMAL + 8, best_ny)
+    store_f64(con + _P_NORMAL + 16, 0.0)
+    store_f64(con + _P_TANGENT, 0.0)
+    store_f64(con + _P_TANGENT + 8, 0.0)
+    store_f64(con + _P_TANGENT + 16, 0.0)
+    return 1
+
+
+@njit(cache=True, inline="always")
+def _window(row, mat, pos, opos):  # type: ignore[no-untyped-def]
+    """The first tooth (raw index, may be < 0) of the teeth of the gear of proxy row ``row`` that
+    face the centre ``opos``: (lo, count, n_teeth), teeth lo … lo + count - 1 modulo n_teeth."""
+    n = int(load_f64(row + 16))
+    pitch, first, half = load_f64(row + 24), load_f64(row + 32), int(load_f64(row + 40))
+    toward = math.atan2(load_f64(opos + 8) - load_f64(pos + 8), load_f64(opos) - load_f64(pos))
+    turned = math.atan2(load_f64(mat + 24), load_f64(mat))  # the body's rotation about z
+    centre = int(math.floor((toward - turned - first) / pitch + 0.5)) % n
+    return centre - half, 2 * half + 1, n
+
+
+@njit(cache=True, inline="always")
+def _sorted_tooth(lo, count, n, i):  # type: ignore[no-untyped-def]
+    """Tooth ``i`` (0 … count-1) of the window lo … lo+count-1 modulo n, in ascending tooth order."""
+    if lo < 0:
+        shift = -lo
+    elif lo + count > n:
+        shift = count - (lo + count - n)
+    else:
+        shift = 0
+    return (lo + (i + shift) % count) % n
+
+
+def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
+    """``mjfCollision`` for box : box (plant/proxy.py): writes at most :data:`MAX_CONTACTS`
+    contacts to ``con`` and returns how many. ``g1 = -1`` returns the compiled-in value number
+    ``g2`` of :func:`offsets` + :func:`constants` instead."""
+    if g1 < 0:
+        compiled_in = (_M_NUSER_GEOM, _M_BODYID, _M_USER, _M_MARGIN, _M_NUMERIC_ADR, _M_NUMERIC_DATA, _D_XPOS,
+                       _D_XMAT, _P_DIST, _P_POS, _P_NORMAL, _P_TANGENT, _P_SIZE, PROXY_SIZE, TOOTH_SIZE, CIRCLE,
+                       PRETEST_AT, EXACT_AT, MAX_CONTACTS, int(PROXY_MAGIC - 1099511627776.0),
+                       int(round(TILT * 1e15)))  # fmt: skip
+        return compiled_in[g2] if 0 <= g2 < len(compiled_in) else -1
+    n_user = load_ptr(m + _M_NUSER_GEOM)  # mjtSize
+    if n_user < PROXY_SIZE:
+        return _fallback(m, d, con, g1, g2, margin)
+    user = load_ptr(m + _M_USER)
+    row1, row2 = user + 8 * n_user * g1, user + 8 * n_user * g2
+    if load_f64(row1) != PROXY_MAGIC or load_f64(row2) != PROXY_MAGIC:
+        return _fallback(m, d, con, g1, g2, margin)
+    bodyid = load_ptr(m + _M_BODYID)
+    b1, b2 = load_i32(bodyid + 4 * g1), load_i32(bodyid + 4 * g2)
+    xmat, xpos = load_ptr(d + _D_XMAT), load_ptr(d + _D_XPOS)
+    mat1, mat2 = xmat + 72 * b1, xmat + 72 * b2
+    pos1, pos2 = xpos + 24 * b1, xpos + 24 * b2
+    for mat in (mat1, mat2):
+        # a gear off its hinge's axis is not its polygons swept along z: no contact (a proxy
+        # model is built only for gears on hinges about z, plant/proxy.py)
+        if (abs(load_f64(mat + 16)) > TILT or abs(load_f64(mat + 40)) > TILT
+                or abs(load_f64(mat + 48)) > TILT or abs(load_f64(mat + 56)) > TILT):  # fmt: skip
+            return 0
+    adr, data = load_ptr(m + _M_NUMERIC_ADR), load_ptr(m + _M_NUMERIC_DATA)
+    teeth1 = data + 8 * load_i32(adr + 4 * int(load_f64(row1 + 8)))
+    teeth2 = data + 8 * load_i32(adr + 4 * int(load_f64(row2 + 8)))
+    reach1, reach2 = load_f64(row1 + 48), load_f64(row2 + 48)  # circles holding each gear's teeth
+    margins = load_ptr(m + _M_MARGIN)
+    limit = max(load_f64(margins + 8 * g1), load_f64(margins + 8 * g2))
+    lo1, count1, n1 = _window(row1, mat1, pos1, pos2)
+    lo2, count2, n2 = _window(row2, mat2, pos2, pos1)
+    r0, r1, r3, r4 = load_f64(mat1), load_f64(mat1 + 8), load_f64(mat1 + 24), load_f64(mat1 + 32)
+    o0, o1, o3, o4 = load_f64(mat2), load_f64(mat2 + 8), load_f64(mat2 + 24), load_f64(mat2 + 32)
+    p1x, p1y, p2x, p2y = load_f64(pos1), load_f64(pos1 + 8), load_f64(pos2), load_f64(pos2 + 8)
+    # gear 2's teeth that reach into gear 1's tip circle: a bit each, in window order
+    near2 = 0
+    for i in range(count2):
+        t2 = teeth2 + 8 * TOOTH_SIZE * _sorted_tooth(lo2, count2, n2, i)
+        cx, cy, rad = load_f64(t2), load_f64(t2 + 8), load_f64(t2 + 16)
+        wx, wy = p2x + o0 * cx + o1 * cy - p1x, p2y + o3 * cx + o4 * cy - p1y
+        if wx * wx + wy * wy < (reach1 + rad) * (reach1 + rad):
+            near2 |= 1 << i
+    written = 0
+    for i1 in range(count1):
+        t1 = teeth1 + 8 * TOOTH_SIZE * _sorted_tooth(lo1, count1, n1, i1)
+        cx, cy, rad1 = load_f64(t1), load_f64(t1 + 8), load_f64(t1 + 16)
+        w1x, w1y = p1x + r0 * cx + r1 * cy, p1y + r3 * cx + r4 * cy
+        if (w1x - p2x) * (w1x - p2x) + (w1y - p2y) * (w1y - p2y) >= (reach2 + rad1) * (reach2 + rad1):
+            continue
+        for i2 in range(count2):
+            if not near2 & (1 << i2):
+                continue
+            t2 = teeth2 + 8 * TOOTH_SIZE * _sorted_tooth(lo2, count2, n2, i2)
+            cx, cy, rad2 = load_f64(t2), load_f64(t2 + 8), load_f64(t2 + 16)
+            wx, wy = p2x + o0 * cx + o1 * cy - w1x, p2y + o3 * cx + o4 * cy - w1y
+            if wx * wx + wy * wy >= (rad1 + rad2 + limit) * (rad1 + rad2 + limit):
+                continue
+            if _apart(t1 + 8 * PRETEST_AT, mat1, pos1, t2 + 8 * PRETEST_AT, mat2, pos2, limit):
+                continue
+            if written == MAX_CONTACTS:
+                return written  # MuJoCo has room for no more (mj_maxContact of two boxes)
+            got = _exact(t1 + 8 * EXACT_AT, mat1, pos1, t2 + 8 * EXACT_AT, mat2, pos2, con + _P_SIZE * written)
+            if got > 0:
+                written += 1
+    return written
