@@ -516,6 +516,7 @@ def test_bench_runs_briefly_and_prints_ratios():
     assert code == 0, stderr
     assert "closed loop" in stdout
     assert "of which the loop (that run without its recording" in stdout  # goal 2's split
+    assert "gear proxies / every tooth a geom" in stdout
     # the figures say what they were measured with: the ratios move with MuJoCo's version
     machine = next(line for line in stdout.splitlines() if line.strip().startswith("machine:"))
     assert f"mujoco {mujoco.__version__}," in machine

@@ -2,7 +2,7 @@
 
     python tools/contact_order.py [--steps 4000]
 
-Steps the twin's model (``mjcf.build_model``, both collision hooks installed) under ±2.5 N·m on
+Steps the twin's tooth model (``mjcf.build_model(proxies=False)``, its collision hooks installed) under ±2.5 N·m on
 every motor, reversed every 400 steps, and after each step groups the contacts by body pair and
 checks that each group is sorted by (geom1, geom2) and which bodies geom1 and geom2 belong to.
 MuJoCo sorts the contacts of a body pair after its mid-phase (a stable sort on the geom ids), so
@@ -25,7 +25,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=4000)
     args = parser.parse_args()
-    model = build_model(GearTrainSpec())
+    model = build_model(GearTrainSpec(), proxies=False)  # every tooth a geom: the order to keep
     data = mujoco.MjData(model)
     groups = multi = unsorted = 0
     first_bodies: set[int] = set()

@@ -77,7 +77,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     assert pretest.install() == ""
-    model = build_model()
+    model = build_model(proxies=False)  # every tooth a geom: the lever measured here
     print(agreement(model, args.seconds))
     before = baseline_model()
     best = {"mujoco": np.inf, "exact": np.inf, "before": np.inf}

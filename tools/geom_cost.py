@@ -4,7 +4,7 @@
     valgrind --tool=callgrind --toggle-collect=mj_step python tools/geom_cost.py --extra 200
     callgrind_annotate callgrind.out.<pid> | grep "mj_collision \\|mj_local2GlobalQuat"
 
-Builds the twin's model (``mjcf.build_model``, both collision hooks) with ``--extra`` tiny hidden
+Builds the twin's tooth model (``mjcf.build_model(proxies=False)``, its collision hooks) with ``--extra`` tiny hidden
 spheres on the load gear that collide with nothing (contype and conaffinity 0, group 4), then
 steps the callgrind drive of docs/plant.md (four motors at +2.5 N·m for 0.1 s, then −2.5 N·m for
 0.1 s). The difference between two counts is what MuJoCo spends on geoms as such (their poses
@@ -28,8 +28,8 @@ def main() -> None:
     args = parser.parse_args()
     spec_of = mjcf.build_spec
 
-    def with_idle_geoms(geometry: GearTrainSpec) -> mujoco.MjSpec:
-        spec = spec_of(geometry)
+    def with_idle_geoms(geometry: GearTrainSpec, **kw: bool) -> mujoco.MjSpec:
+        spec = spec_of(geometry, **kw)
         load = next(b for b in spec.bodies if b.name == mjcf.LOAD_BODY)
         for i in range(args.extra):
             load.add_geom(name=f"idle{i}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.001, 0.0, 0.0],
@@ -37,7 +37,7 @@ def main() -> None:
         return spec
 
     mjcf.build_spec = with_idle_geoms  # build_model compiles through it (its cache is per process)
-    model = mjcf.build_model(GearTrainSpec())
+    model = mjcf.build_model(GearTrainSpec(), proxies=False)  # the tooth model, as measured
     data = mujoco.MjData(model)
     steps = round(0.1 / model.opt.timestep)
     for torque in (2.5, -2.5):

@@ -54,7 +54,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=0.8)
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    model = build_model()
+    model = build_model(proxies=False)  # every tooth a geom: the lever measured here
     plain, _, _, _ = drive(model, args.seconds, on=False)
     fast, _, seen, dropped = drive(model, args.seconds, on=True, count=True)
     steps = round(args.seconds / model.opt.timestep)

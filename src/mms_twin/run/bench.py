@@ -206,7 +206,7 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     """Measure and format the figures (one run, same process, same load)."""
     from mms_twin.control.bench import tick_cost
     from mms_twin.io.rerun_sink import RerunSink
-    from mms_twin.plant import narrow, pretest
+    from mms_twin.plant import narrow, pretest, proxy
     from mms_twin.plant.mjcf import baseline_model, build_model
     from mms_twin.plant.model_tools import bare_physics_rate
     from mms_twin.run.startup import startup_rows
@@ -221,10 +221,11 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
 
     # Today's model against the one before the speed work (issue 15), the same drive, runs
     # interleaved so both see the same machine load; best of REPEATS each. The model before is
-    # stepped by MuJoCo alone (neither of our collision hooks installed, as it was stepped), and
-    # the current one also without the tooth-pair pre-test (plant/pretest.py, same bits) and
-    # without the exact narrow phase (plant/narrow.py), to show what each lever gives.
-    current, before = build_model(geometry), baseline_model()
+    # stepped by MuJoCo alone (none of our collision hooks installed, as it was stepped). Today's
+    # is the proxy model (plant/proxy.py); to show what each lever gives, also the tooth model
+    # (every tooth a geom, the same bits), and that one without the tooth-pair pre-test
+    # (plant/pretest.py, same bits) and without the exact narrow phase (plant/narrow.py).
+    current, teeth, before = build_model(geometry), build_model(geometry, proxies=False), baseline_model()
 
     def without(model: Any, *hooks: Any) -> dict[str, float]:
         for hook in hooks:
@@ -235,10 +236,11 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
             for hook in hooks:
                 hook.install()
 
-    runs = [(bare_physics_rate(model=current, seconds=seconds), without(before, pretest, narrow),
-             without(current, pretest), without(current, narrow)) for _ in range(REPEATS)]  # fmt: skip
-    bare, bare_before, bare_plain, bare_convex = (max((r[i] for r in runs), key=lambda r: r["real_time_factor"])
-                                                  for i in range(4))  # fmt: skip
+    runs = [(bare_physics_rate(model=current, seconds=seconds), without(before, pretest, narrow, proxy),
+             bare_physics_rate(model=teeth, seconds=seconds), without(teeth, pretest), without(teeth, narrow))
+            for _ in range(REPEATS)]  # fmt: skip
+    bare, bare_before, bare_teeth, bare_plain, bare_convex = (
+        max((r[i] for r in runs), key=lambda r: r["real_time_factor"]) for i in range(5))  # fmt: skip
     bare_period = substeps / bare["steps_per_second"]
     twin_period = _open_loop_period(scenario)
     closed_period, result = _closed_loop_period(scenario)
@@ -269,10 +271,12 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     rows = [
         ("bare mj_step, model before issue 15", f"{bare_before['steps_per_second']:,.0f} steps/s",
          f"{bare_before['real_time_factor']:.2f}x real time ({bare_before['physics_timestep'] * 1e3:g} ms)"),
-        ("bare mj_step", f"{bare['steps_per_second']:,.0f} steps/s", f"{bare['real_time_factor']:.2f}x real time"),
-        ("  the same, without the tooth-pair pre-test", f"{bare_plain['steps_per_second']:,.0f} steps/s",
+        ("bare mj_step (gear proxies)", f"{bare['steps_per_second']:,.0f} steps/s", f"{bare['real_time_factor']:.2f}x real time"),
+        ("  the same, every tooth a geom", f"{bare_teeth['steps_per_second']:,.0f} steps/s",
+         f"{bare_teeth['real_time_factor']:.2f}x real time"),
+        ("    and without the tooth-pair pre-test", f"{bare_plain['steps_per_second']:,.0f} steps/s",
          f"{bare_plain['real_time_factor']:.2f}x real time"),
-        ("  the same, MuJoCo's narrow phase for teeth", f"{bare_convex['steps_per_second']:,.0f} steps/s",
+        ("    and MuJoCo's narrow phase for teeth", f"{bare_convex['steps_per_second']:,.0f} steps/s",
          f"{bare_convex['real_time_factor']:.2f}x real time"),
         ("twin plant, open loop", f"{twin_period * 1e6:.0f} us/period", f"{period / twin_period:.2f}x real time"),
         (f"closed loop twin + {controller}", f"{closed_period * 1e6:.0f} us/tick", f"{period / closed_period:.2f}x real time"),
@@ -307,8 +311,9 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         "ratios (the figures to compare between versions; absolute times vary with machine load):",
         f"  bare physics, now / before issue 15 (simulated s per wall s): "
         f"{bare['real_time_factor'] / bare_before['real_time_factor']:.2f}",
-        f"  bare physics, tooth-pair pre-test on / off:    {bare['real_time_factor'] / bare_plain['real_time_factor']:.2f}",
-        f"  bare physics, exact narrow phase / MuJoCo's:   {bare['real_time_factor'] / bare_convex['real_time_factor']:.2f}",
+        f"  bare physics, gear proxies / every tooth a geom: {bare['real_time_factor'] / bare_teeth['real_time_factor']:.2f}",
+        f"  bare physics, tooth-pair pre-test on / off:    {bare_teeth['real_time_factor'] / bare_plain['real_time_factor']:.2f}",
+        f"  bare physics, exact narrow phase / MuJoCo's:   {bare_teeth['real_time_factor'] / bare_convex['real_time_factor']:.2f}",
         f"  closed loop / bare physics per control period: {closed_period / bare_period:.2f}",
         f"  run with recording / bare mj_step of that run (issue 15 goal 2): {run_tick / replay_tick:.2f} wall,"
         f" {goal['run_cpu'] / goal['replay_cpu']:.2f} CPU time",
