@@ -68,3 +68,9 @@ def test_render_draws_the_gear_train_headless(tmp_path):
     assert image.shape[:2] == (120, 160)
     # not a blank frame: the gears are lit, the background is dark
     assert image[..., :3].std() > 0.05
+
+
+def test_check_says_which_model_it_drove() -> None:
+    assert "24 geoms (gear proxies" in check(seconds=0.05)
+    # with a contact margin the tooth model, and why
+    assert "geoms (every tooth a geom: contact_margin is 1e-05 m" in check(GearTrainSpec(contact_margin=1e-5), seconds=0.05)

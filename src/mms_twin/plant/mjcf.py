@@ -118,8 +118,8 @@ def _set_inertia(body: mujoco.MjsBody, inertia: float) -> None:
 def build_spec(geometry: GearTrainSpec, *, proxies: bool = False) -> mujoco.MjSpec:
     """The gear train as an :class:`mujoco.MjSpec` (uncompiled): every tooth a convex mesh geom,
     or with ``proxies`` each gear's teeth one box proxy and a ``<numeric>`` (plant/proxy.py;
-    :func:`_compiled` fills in their rows, and the model is only right with the proxy function
-    installed)."""
+    :func:`_compiled_proxies` fills in their rows, and the model is only right with the proxy
+    function installed)."""
     g = geometry
     spec = mujoco.MjSpec()
     spec.modelname = "mms4"
@@ -148,7 +148,8 @@ def build_spec(geometry: GearTrainSpec, *, proxies: bool = False) -> mujoco.MjSp
     spec.stat.extent = 0.5
 
     # Room in every geom's user row for its tooth-pair pre-test polygon (plant/pretest.py) and
-    # its exact polygon (plant/narrow.py), written after compiling, from the compiled meshes.
+    # its exact polygon (plant/narrow.py), written after compiling, from the compiled meshes;
+    # in a proxy model for a proxy's row (plant/proxy.py), the polygons being in <numeric>s.
     spec.nuser_geom = proxy.PROXY_SIZE if proxies else narrow.USER_SIZE
 
     spec.add_numeric(name="gear_ratio", data=[g.gear_ratio])
@@ -268,8 +269,8 @@ def build_model(geometry: GearTrainSpec | None = None, *, proxies: bool | None =
     for the proxy model (ValueError where it is not allowed), False for the tooth model.
 
     Each is a copy (``mj_copyModel``, ~0.3 ms) of one model compiled once per geometry in this
-    process (~7 ms, the proxy model ~15 ms): a sweep's runs mostly share their geometry, and
-    the copy has the same bits.
+    process (the tooth model ~35 ms, the proxy model ~40 ms more, from the tooth model's rows): a
+    sweep's runs mostly share their geometry, and the copy has the same bits.
     """
     g = GearTrainSpec() if geometry is None else geometry
     # process-global, once: the twin's physics is that of this model stepped anywhere in the

@@ -14,7 +14,7 @@ import numpy as np
 
 from mms_twin.interface import LOAD_NAME, MOTOR_NAMES, N_MOTORS
 from mms_twin.plant.geometry import GearTrainSpec
-from mms_twin.plant.mjcf import DEFAULT_MODEL_PATH, build_model, install_collision_hooks, to_xml
+from mms_twin.plant.mjcf import DEFAULT_MODEL_PATH, build_model, install_collision_hooks, proxy_reason, to_xml
 
 
 def export(path: str | Path | None = None, geometry: GearTrainSpec | None = None) -> Path:
@@ -117,8 +117,10 @@ def check(geometry: GearTrainSpec | None = None, *, seconds: float = 0.2) -> str
     g = GearTrainSpec() if geometry is None else geometry
     lines = []
     model = build_model(g)
+    why = proxy_reason(g)
+    kind = "gear proxies, plant/proxy.py" if not why else f"every tooth a geom: {why}"
     lines.append(
-        f"model: {model.nbody - 1} bodies, {model.ngeom} geoms, timestep {model.opt.timestep * 1e3:g} ms, "
+        f"model: {model.nbody - 1} bodies, {model.ngeom} geoms ({kind}), timestep {model.opt.timestep * 1e3:g} ms, "
         f"n = {g.gear_ratio:g}, free play 2α = {g.backlash_angle * 1e3:.4g} mrad "
         f"(half-width α = {g.backlash_half_width * 1e3:.4g} mrad, load side)"
     )
