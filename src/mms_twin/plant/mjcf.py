@@ -266,7 +266,10 @@ def build_model(geometry: GearTrainSpec | None = None, *, proxies: bool | None =
     With ``proxies`` None the model is the proxy model (one collision box per gear, its teeth
     as data, plant/proxy.py: every step the same bits as the tooth model, ~1.5x faster) where
     :func:`proxy_reason` allows it, else the tooth model (every tooth a mesh geom); True asks
-    for the proxy model (ValueError where it is not allowed), False for the tooth model.
+    for the proxy model (ValueError where it is not allowed), False for the tooth model. A proxy
+    model is only right in a process with the proxy function installed (this one, or any that
+    calls :func:`install_collision_hooks`); for MuJoCo elsewhere (its viewer, a saved copy)
+    use the tooth model, :func:`to_xml` / ``models/mms4.xml``.
 
     Each is a copy (``mj_copyModel``, ~0.3 ms) of one model compiled once per geometry in this
     process (the tooth model ~35 ms, the proxy model ~40 ms more, from the tooth model's rows): a
