@@ -77,20 +77,22 @@ def test_contacts_name_the_proxies_and_the_teeth_are_hidden_data() -> None:
 
 
 def test_the_visual_gear_mesh_is_the_teeth_it_replaces() -> None:
-    # what the viewer and the recording draw: the proxy model's gear meshes cover the same
-    # outline as the tooth model's tooth geoms, body by body
+    # what the viewer and the recording draw: each body of the proxy model shows the same
+    # teeth as the tooth model's tooth geoms, at the same angles
     from mms_twin.io.rerun_sink import body_meshes
 
+    def tips(vertices: np.ndarray) -> np.ndarray:
+        """The angles of the vertices at the tip radius, rounded to 1 mrad."""
+        radius = np.hypot(vertices[:, 0], vertices[:, 1])
+        return np.unique(np.round(np.arctan2(vertices[:, 1], vertices[:, 0])[radius > 0.99 * radius.max()], 3))
+
     bodies = (LOAD_BODY, *PINION_BODIES)
-    teeth, proxies = body_meshes(build_model(proxies=False), bodies), body_meshes(build_model(), bodies)
+    g = GearTrainSpec(load_teeth=72, pinion_teeth=18)  # 90° is 4.5 pinion pitches: each pinion turned its own way
+    teeth, proxies = body_meshes(build_model(g, proxies=False), bodies), body_meshes(build_model(g), bodies)
     for body in bodies:
         a, b = teeth[body][0], proxies[body][0]
-        for axis in range(3):
-            assert a[:, axis].min() == pytest.approx(b[:, axis].min(), abs=1e-6), body
-            assert a[:, axis].max() == pytest.approx(b[:, axis].max(), abs=1e-6), body
-        polar = lambda v: np.sort(np.round(np.arctan2(v[:, 1], v[:, 0])[np.hypot(v[:, 0], v[:, 1]) > 0.99 * np.hypot(v[:, 0], v[:, 1]).max()], 3))  # noqa: E731
-        # the tips at the same angles (each gear turned as in the tooth model)
-        assert np.allclose(np.unique(polar(a)), np.unique(polar(b)), atol=2e-3), body
+        assert np.allclose(a.min(axis=0), b.min(axis=0), atol=1e-6) and np.allclose(a.max(axis=0), b.max(axis=0), atol=1e-6), body
+        assert np.allclose(tips(a), tips(b), atol=2e-3), body
 
 
 def test_a_margin_keeps_every_tooth_a_geom() -> None:
