@@ -231,3 +231,17 @@ def test_no_tooth_outside_its_window_can_reach_the_other_gear() -> None:
             widest = max(widest, int(np.abs(offsets).max()))
         assert widest >= half - 1  # and the window is not wider than it needs to be
     assert g.load_teeth > 2 * half + 1
+
+
+def test_an_edit_of_a_callee_changes_what_the_compiled_function_must_report(tmp_path, monkeypatch) -> None:
+    # numba's cache of the C function watches only its own file; the checksum of the files it
+    # calls into is compiled in and compared at install, so an edited callee is compiled again
+    from mms_twin.plant import _narrow_kernel, _proxy_kernel
+
+    before = _proxy_kernel.constants()
+    edited = tmp_path / "_narrow_kernel.py"
+    edited.write_bytes(open(_narrow_kernel.__file__, "rb").read() + b"\n# edited\n")
+    monkeypatch.setattr(_narrow_kernel, "__file__", str(edited))
+    after = _proxy_kernel.constants()
+    assert before[:-1] == after[:-1] and before[-1] != after[-1]
+    assert _proxy_kernel._CALLEES == before[-1]  # what this process compiled in

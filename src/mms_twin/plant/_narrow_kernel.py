@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from numba import types
+from numba import njit, types
 from numba.extending import intrinsic
 
 from mms_twin._jit import register_sources
@@ -65,38 +65,15 @@ def _fallback(typingctx: Any, m: Any, d: Any, con: Any, g1: Any, g2: Any, margin
 register_sources(_fallback, __file__)
 
 
-def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
-    """``mjfCollision`` for mesh : mesh (plant/narrow.py): writes at most one contact to ``con``
-    and returns how many. ``g1 = -1`` returns the compiled-in value number ``g2`` of
-    :func:`offsets` + :func:`constants` instead."""
-    if g1 < 0:
-        compiled_in = (_M_NUSER_GEOM, _M_BODYID, _M_USER, _D_XPOS, _D_XMAT, _P_DIST, _P_POS, _P_NORMAL,
-                       _P_TANGENT, EXACT, EXACT_HEADER, STRIDE, int(MAGIC - 1099511627776.0),
-                       int(round(TILT * 1e15)))  # fmt: skip
-        return compiled_in[g2] if 0 <= g2 < len(compiled_in) else -1
-    n_user = load_ptr(m + _M_NUSER_GEOM)  # mjtSize
-    if n_user < EXACT + EXACT_HEADER + 3 * STRIDE:
-        return _fallback(m, d, con, g1, g2, margin)
-    user = load_ptr(m + _M_USER)
-    row1, row2 = user + 8 * n_user * g1, user + 8 * n_user * g2
-    if load_f64(row1) != MAGIC or load_f64(row2) != MAGIC:
-        return _fallback(m, d, con, g1, g2, margin)
-    poly1, poly2 = row1 + 8 * EXACT, row2 + 8 * EXACT
+@njit(cache=True, inline="always")
+def exact_contact(poly1, mat1, pos1, poly2, mat2, pos2, con, margin):  # type: ignore[no-untyped-def]
+    """The contact of two exact tooth polygons (narrow.py's part of a row: K, the faces' z range,
+    K × (x, y, nx, ny, c)) placed by their bodies' rotations (``mat``) and positions (``pos``),
+    written to the ``mjPreContact`` at ``con``: 1 when written, 0 when they do not penetrate
+    (no margin), -1 for MuJoCo's narrow phase to decide (apart within a margin; faces
+    overlapping along z by less than the depth). Steps 2 and 3 of narrow.py's docstring; the
+    gear proxies write their contacts through it too (plant/_proxy_kernel.py)."""
     k1, k2 = int(load_f64(poly1)), int(load_f64(poly2))
-    most = (n_user - EXACT - EXACT_HEADER) // STRIDE
-    if k1 < 3 or k2 < 3 or k1 > most or k2 > most:
-        return _fallback(m, d, con, g1, g2, margin)
-    bodyid = load_ptr(m + _M_BODYID)
-    b1, b2 = load_i32(bodyid + 4 * g1), load_i32(bodyid + 4 * g2)
-    xmat, xpos = load_ptr(d + _D_XMAT), load_ptr(d + _D_XPOS)
-    mat1, mat2 = xmat + 72 * b1, xmat + 72 * b2
-    for mat in (mat1, mat2):
-        # a body turning about the world's z (as the pre-test asks): tilted, the tooth is not
-        # its polygon swept along z, and MuJoCo's 3D narrow phase decides
-        if (abs(load_f64(mat + 16)) > TILT or abs(load_f64(mat + 40)) > TILT
-                or abs(load_f64(mat + 48)) > TILT or abs(load_f64(mat + 56)) > TILT):  # fmt: skip
-            return _fallback(m, d, con, g1, g2, margin)
-    pos1, pos2 = xpos + 24 * b1, xpos + 24 * b2
     z_low = max(load_f64(pos1 + 16) + load_f64(poly1 + 8), load_f64(pos2 + 16) + load_f64(poly2 + 8))
     z_high = min(load_f64(pos1 + 16) + load_f64(poly1 + 16), load_f64(pos2 + 16) + load_f64(poly2 + 16))
     # Separating-axis theorem on the two convex polygons: the largest separation over the edge
@@ -147,7 +124,7 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
                 # not penetrating: no contact without a margin (MuJoCo makes one only below
                 # zero distance); with one, the distance is not the largest separation
                 # (corners), so MuJoCo measures it
-                return 0 if margin <= 0.0 else _fallback(m, d, con, g1, g2, margin)
+                return 0 if margin <= 0.0 else -1
             if s > best:
                 vat = other + 8 * (EXACT_HEADER + STRIDE * lowest_at)
                 vx, vy = load_f64(vat), load_f64(vat + 8)
@@ -156,7 +133,7 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
                 best_vx, best_vy = load_f64(opos) + o0 * vx + o1 * vy, load_f64(opos + 8) + o3 * vx + o4 * vy
     if z_high - z_low <= -best:
         # the faces overlap along z by less than the depth in the plane: not a flank contact
-        return _fallback(m, d, con, g1, g2, margin)
+        return -1
     # The deepest vertex v of the other polygon lies -best inside this one's edge: the witness
     # points are v and v - best·n, the contact midway, its normal from geom 1 to geom 2.
     best_nx, best_ny = best_ex, best_ey
@@ -176,3 +153,38 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
     store_f64(con + _P_TANGENT + 8, 0.0)
     store_f64(con + _P_TANGENT + 16, 0.0)
     return 1
+
+
+def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
+    """``mjfCollision`` for mesh : mesh (plant/narrow.py): writes at most one contact to ``con``
+    and returns how many. ``g1 = -1`` returns the compiled-in value number ``g2`` of
+    :func:`offsets` + :func:`constants` instead."""
+    if g1 < 0:
+        compiled_in = (_M_NUSER_GEOM, _M_BODYID, _M_USER, _D_XPOS, _D_XMAT, _P_DIST, _P_POS, _P_NORMAL,
+                       _P_TANGENT, EXACT, EXACT_HEADER, STRIDE, int(MAGIC - 1099511627776.0),
+                       int(round(TILT * 1e15)))  # fmt: skip
+        return compiled_in[g2] if 0 <= g2 < len(compiled_in) else -1
+    n_user = load_ptr(m + _M_NUSER_GEOM)  # mjtSize
+    if n_user < EXACT + EXACT_HEADER + 3 * STRIDE:
+        return _fallback(m, d, con, g1, g2, margin)
+    user = load_ptr(m + _M_USER)
+    row1, row2 = user + 8 * n_user * g1, user + 8 * n_user * g2
+    if load_f64(row1) != MAGIC or load_f64(row2) != MAGIC:
+        return _fallback(m, d, con, g1, g2, margin)
+    poly1, poly2 = row1 + 8 * EXACT, row2 + 8 * EXACT
+    k1, k2 = int(load_f64(poly1)), int(load_f64(poly2))
+    most = (n_user - EXACT - EXACT_HEADER) // STRIDE
+    if k1 < 3 or k2 < 3 or k1 > most or k2 > most:
+        return _fallback(m, d, con, g1, g2, margin)
+    bodyid = load_ptr(m + _M_BODYID)
+    b1, b2 = load_i32(bodyid + 4 * g1), load_i32(bodyid + 4 * g2)
+    xmat, xpos = load_ptr(d + _D_XMAT), load_ptr(d + _D_XPOS)
+    mat1, mat2 = xmat + 72 * b1, xmat + 72 * b2
+    for mat in (mat1, mat2):
+        # a body turning about the world's z (as the pre-test asks): tilted, the tooth is not
+        # its polygon swept along z, and MuJoCo's 3D narrow phase decides
+        if (abs(load_f64(mat + 16)) > TILT or abs(load_f64(mat + 40)) > TILT
+                or abs(load_f64(mat + 48)) > TILT or abs(load_f64(mat + 56)) > TILT):  # fmt: skip
+            return _fallback(m, d, con, g1, g2, margin)
+    got = exact_contact(poly1, mat1, xpos + 24 * b1, poly2, mat2, xpos + 24 * b2, con, margin)
+    return _fallback(m, d, con, g1, g2, margin) if got < 0 else got

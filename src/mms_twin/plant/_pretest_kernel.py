@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 
 import mujoco
+from numba import njit
 
 from mms_twin.plant._capi import load_f64, load_i32, load_ptr, struct_layout
 from mms_twin.plant.pretest import HEADER, MAGIC, TILT
@@ -43,6 +44,40 @@ def offsets() -> tuple[int, ...]:
 
 (_M_NUSER_GEOM, _M_CONTYPE, _M_CONAFFINITY, _M_BODYID, _M_MARGIN, _M_USER, _M_ENABLEFLAGS, _M_O_MARGIN,
  _D_XPOS, _D_XMAT) = offsets()  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def polygons_apart(row1, mat1, pos1, row2, mat2, pos2, limit):  # type: ignore[no-untyped-def]
+    """Whether two pre-test polygons (rows at ``row1``/``row2``: MAGIC, K, K × (x, y, nx, ny, c)),
+    placed by their bodies' rotations (``mat``) and positions (``pos``), are further apart than
+    ``limit`` along an edge normal of either: the separating-axis test of the module docstring
+    (also the gear proxies' filter, plant/_proxy_kernel.py)."""
+    k1, k2 = int(load_f64(row1 + 8)), int(load_f64(row2 + 8))
+    for side in range(2):
+        if side == 0:
+            row, mat, pos, k, other, omat, opos, ok = row1, mat1, pos1, k1, row2, mat2, pos2, k2
+        else:
+            row, mat, pos, k, other, omat, opos, ok = row2, mat2, pos2, k2, row1, mat1, pos1, k1
+        r0, r1 = load_f64(mat), load_f64(mat + 8)
+        r3, r4 = load_f64(mat + 24), load_f64(mat + 32)
+        o0, o1 = load_f64(omat), load_f64(omat + 8)
+        o3, o4 = load_f64(omat + 24), load_f64(omat + 32)
+        px, py = load_f64(pos), load_f64(pos + 8)
+        qx, qy = load_f64(opos), load_f64(opos + 8)
+        for e in range(k):
+            at = row + 8 * (HEADER + 5 * e)
+            ex, ey = load_f64(at + 16), load_f64(at + 24)
+            nx, ny = r0 * ex + r1 * ey, r3 * ex + r4 * ey  # the edge normal in the world
+            # the other polygon's vertices v_j in the world are q + O v_j: n·(q + O v_j)
+            # = n·q + (Oᵀn)·v_j, so project its body-frame vertices on Oᵀn
+            mx, my = o0 * nx + o3 * ny, o1 * nx + o4 * ny
+            lowest = math.inf
+            for j in range(ok):
+                vat = other + 8 * (HEADER + 5 * j)
+                lowest = min(lowest, mx * load_f64(vat) + my * load_f64(vat + 8))
+            if nx * qx + ny * qy + lowest - (load_f64(at + 32) + nx * px + ny * py) > limit:
+                return True
+    return False
 
 
 def pretest(m, d, g1, g2):  # type: ignore[no-untyped-def]
@@ -87,30 +122,4 @@ def pretest(m, d, g1, g2):  # type: ignore[no-untyped-def]
     else:
         margin_ptr = load_ptr(m + _M_MARGIN)
         limit = max(load_f64(margin_ptr + 8 * g1), load_f64(margin_ptr + 8 * g2))
-    for side in range(2):
-        if side == 0:
-            row, mat, pos, k = row1, mat1, xpos + 24 * b1, k1
-            other, omat, opos, ok = row2, mat2, xpos + 24 * b2, k2
-        else:
-            row, mat, pos, k = row2, mat2, xpos + 24 * b2, k2
-            other, omat, opos, ok = row1, mat1, xpos + 24 * b1, k1
-        r0, r1 = load_f64(mat), load_f64(mat + 8)
-        r3, r4 = load_f64(mat + 24), load_f64(mat + 32)
-        o0, o1 = load_f64(omat), load_f64(omat + 8)
-        o3, o4 = load_f64(omat + 24), load_f64(omat + 32)
-        px, py = load_f64(pos), load_f64(pos + 8)
-        qx, qy = load_f64(opos), load_f64(opos + 8)
-        for e in range(k):
-            at = row + 8 * (HEADER + 5 * e)
-            ex, ey = load_f64(at + 16), load_f64(at + 24)
-            nx, ny = r0 * ex + r1 * ey, r3 * ex + r4 * ey  # the edge normal in the world
-            # the other polygon's vertices v_j in the world are q + O v_j: n·(q + O v_j)
-            # = n·q + (Oᵀn)·v_j, so project its body-frame vertices on Oᵀn
-            mx, my = o0 * nx + o3 * ny, o1 * nx + o4 * ny
-            lowest = math.inf
-            for j in range(ok):
-                vat = other + 8 * (HEADER + 5 * j)
-                lowest = min(lowest, mx * load_f64(vat) + my * load_f64(vat + 8))
-            if nx * qx + ny * qy + lowest - (load_f64(at + 32) + nx * px + ny * py) > limit:
-                return 1
-    return 0
+    return 1 if polygons_apart(row1, mat1, xpos + 24 * b1, row2, mat2, xpos + 24 * b2, limit) else 0

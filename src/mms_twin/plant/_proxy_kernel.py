@@ -6,26 +6,31 @@ twin's construction imports it).
 For each pair of gear proxies MuJoCo passes it, the function finds the tooth pairs that can
 touch (each gear's teeth within its window, a few pitches either side of the line of
 centres, then each tooth's bounding circle against the other gear's reach, then the two
-teeth's circles, then the pre-test's polygons) and writes the contact of each penetrating pair by the
-exact narrow phase's arithmetic (``_narrow_kernel.collide``, the same operations in the same
-order), in ascending (tooth of geom 1, tooth of geom 2) order: the order MuJoCo leaves a body
-pair's tooth contacts in when every tooth is a geom. Pairs of other geoms go to MuJoCo's own
-``mjc_BoxBox`` through :data:`FALLBACK_SYMBOL`.
+teeth's circles, then the pre-test's polygons, ``_pretest_kernel.polygons_apart``) and writes
+the contact of each penetrating pair by the exact narrow phase's own function
+(``_narrow_kernel.exact_contact``), in ascending (tooth of geom 1, tooth of geom 2) order: the
+order MuJoCo leaves a body pair's tooth contacts in when every tooth is a geom. Pairs of other
+geoms go to MuJoCo's own ``mjc_BoxBox`` through :data:`FALLBACK_SYMBOL`.
 
-Struct offsets and the row layout are module constants, compiled in and cached by numba, so
-``install`` asks the compiled function for them (``g1 = -1``) as the other hooks do.
+Struct offsets, the row layout and a checksum of the callees' files (:func:`callees_stamp`)
+are module constants, compiled in and cached by numba, so ``install`` asks the compiled
+function for them (``g1 = -1``) as the other hooks do.
 """
 
 from __future__ import annotations
 
 import math
+import zlib
 from typing import Any
 
 from numba import njit, types
 from numba.extending import intrinsic
 
 from mms_twin._jit import register_sources
-from mms_twin.plant._capi import load_f64, load_i32, load_ptr, store_f64, struct_layout
+from mms_twin.plant import _capi, _narrow_kernel, _pretest_kernel
+from mms_twin.plant._capi import load_f64, load_i32, load_ptr, struct_layout
+from mms_twin.plant._narrow_kernel import exact_contact
+from mms_twin.plant._pretest_kernel import polygons_apart
 from mms_twin.plant.proxy import (
     CIRCLE, EXACT_AT, MAX_CONTACTS, PRETEST_AT, PROXY_MAGIC, PROXY_SIZE, TILT, TOOTH_SIZE,
 )
@@ -46,10 +51,26 @@ def offsets() -> tuple[int, ...]:
             + tuple(pre[n.removeprefix("mjPreContact.")] for n in LAYOUT_NAMES[8:12]) + (pre["__size__"],))  # fmt: skip
 
 
+def callees_stamp() -> int:
+    """A checksum of the files whose compiled code this kernel calls (the exact contact, the
+    pre-test's polygons, the struct intrinsics): numba's cache of a C function watches only its
+    own file, so the compiled function reports the checksum it was compiled with and ``install``
+    compiles it again after an edit of any of them."""
+    total = 0
+    for module in (_narrow_kernel, _pretest_kernel, _capi):
+        with open(module.__file__, "rb") as source:
+            total = zlib.crc32(source.read(), total)
+    return total & 0x7FFFFFFF  # reported through an int32
+
+
 def constants() -> tuple[int, ...]:
-    """The row layout and tolerances as integers, as :func:`collide` reports them."""
+    """The row layout and tolerances as integers, then :func:`callees_stamp`, as :func:`collide`
+    reports them."""
     return (PROXY_SIZE, TOOTH_SIZE, CIRCLE, PRETEST_AT, EXACT_AT, MAX_CONTACTS,
-            int(PROXY_MAGIC - 1099511627776.0), int(round(TILT * 1e15)))  # fmt: skip
+            int(PROXY_MAGIC - 1099511627776.0), int(round(TILT * 1e15)), callees_stamp())  # fmt: skip
+
+
+_CALLEES = callees_stamp()
 
 
 (_M_NUSER_GEOM, _M_BODYID, _M_USER, _M_MARGIN, _M_NUMERIC_ADR, _M_NUMERIC_DATA, _D_XPOS, _D_XMAT,
@@ -73,110 +94,6 @@ def _fallback(typingctx: Any, m: Any, d: Any, con: Any, g1: Any, g2: Any, margin
 
 
 register_sources(_fallback, __file__)
-
-
-@njit(cache=True, inline="always")
-def _apart(row1, mat1, pos1, row2, mat2, pos2, limit):  # type: ignore[no-untyped-def]
-    """Whether the pre-test polygons at ``row1``/``row2`` (pretest.py's row: MAGIC, K, K × 5)
-    are further apart than ``limit``: ``_pretest_kernel.pretest``'s separating-axis loop."""
-    k1, k2 = int(load_f64(row1 + 8)), int(load_f64(row2 + 8))
-    for side in range(2):
-        if side == 0:
-            row, mat, pos, k, other, omat, opos, ok = row1, mat1, pos1, k1, row2, mat2, pos2, k2
-        else:
-            row, mat, pos, k, other, omat, opos, ok = row2, mat2, pos2, k2, row1, mat1, pos1, k1
-        r0, r1 = load_f64(mat), load_f64(mat + 8)
-        r3, r4 = load_f64(mat + 24), load_f64(mat + 32)
-        o0, o1 = load_f64(omat), load_f64(omat + 8)
-        o3, o4 = load_f64(omat + 24), load_f64(omat + 32)
-        px, py = load_f64(pos), load_f64(pos + 8)
-        qx, qy = load_f64(opos), load_f64(opos + 8)
-        for e in range(k):
-            at = row + 8 * (2 + 5 * e)
-            ex, ey = load_f64(at + 16), load_f64(at + 24)
-            nx, ny = r0 * ex + r1 * ey, r3 * ex + r4 * ey
-            mx, my = o0 * nx + o3 * ny, o1 * nx + o4 * ny
-            lowest = math.inf
-            for j in range(ok):
-                vat = other + 8 * (2 + 5 * j)
-                lowest = min(lowest, mx * load_f64(vat) + my * load_f64(vat + 8))
-            if nx * qx + ny * qy + lowest - (load_f64(at + 32) + nx * px + ny * py) > limit:
-                return True
-    return False
-
-
-@njit(cache=True, inline="always")
-def _exact(poly1, mat1, pos1, poly2, mat2, pos2, con):  # type: ignore[no-untyped-def]
-    """The exact contact of two tooth polygons (narrow.py's exact part: K, z range, K × 5) at
-    their bodies' poses, written to ``con``: 1 if written, 0 if they do not penetrate, -1 if
-    their faces overlap along z by less than the depth. ``_narrow_kernel.collide``'s arithmetic
-    after its checks, operation for operation (the contacts are the same bits)."""
-    k1, k2 = int(load_f64(poly1)), int(load_f64(poly2))
-    z_low = max(load_f64(pos1 + 16) + load_f64(poly1 + 8), load_f64(pos2 + 16) + load_f64(poly2 + 8))
-    z_high = min(load_f64(pos1 + 16) + load_f64(poly1 + 16), load_f64(pos2 + 16) + load_f64(poly2 + 16))
-    best = -math.inf
-    best_side, best_ex, best_ey, best_vx, best_vy = 0, 0.0, 0.0, 0.0, 0.0
-    for side in range(2):
-        if side == 0:
-            poly, mat, pos, k, other, omat, opos, ok = poly1, mat1, pos1, k1, poly2, mat2, pos2, k2
-        else:
-            poly, mat, pos, k, other, omat, opos, ok = poly2, mat2, pos2, k2, poly1, mat1, pos1, k1
-        r0, r1, r3, r4 = load_f64(mat), load_f64(mat + 8), load_f64(mat + 24), load_f64(mat + 32)
-        o0, o1, o3, o4 = load_f64(omat), load_f64(omat + 8), load_f64(omat + 24), load_f64(omat + 32)
-        dx, dy = load_f64(opos) - load_f64(pos), load_f64(opos + 8) - load_f64(pos + 8)
-        m00, m01 = o0 * r0 + o3 * r3, o0 * r1 + o3 * r4
-        m10, m11 = o1 * r0 + o4 * r3, o1 * r1 + o4 * r4
-        tx, ty = r0 * dx + r3 * dy, r1 * dx + r4 * dy
-        lowest_at = -1
-        for e in range(k):
-            at = poly + 8 * (3 + 5 * e)
-            ex, ey = load_f64(at + 16), load_f64(at + 24)
-            mx, my = m00 * ex + m01 * ey, m10 * ex + m11 * ey
-            if lowest_at < 0:
-                lowest = math.inf
-                for j in range(ok):
-                    vat = other + 8 * (3 + 5 * j)
-                    value = mx * load_f64(vat) + my * load_f64(vat + 8)
-                    if value < lowest:
-                        lowest, lowest_at = value, j
-            else:
-                vat = other + 8 * (3 + 5 * lowest_at)
-                lowest = mx * load_f64(vat) + my * load_f64(vat + 8)
-                while True:
-                    ahead = lowest_at + 1 if lowest_at + 1 < ok else 0
-                    vat = other + 8 * (3 + 5 * ahead)
-                    value = mx * load_f64(vat) + my * load_f64(vat + 8)
-                    if value >= lowest:
-                        break
-                    lowest, lowest_at = value, ahead
-            s = lowest + ex * tx + ey * ty - load_f64(at + 32)
-            if s >= 0.0:
-                return 0
-            if s > best:
-                vat = other + 8 * (3 + 5 * lowest_at)
-                vx, vy = load_f64(vat), load_f64(vat + 8)
-                best, best_side = s, side
-                best_ex, best_ey = r0 * ex + r1 * ey, r3 * ex + r4 * ey
-                best_vx, best_vy = load_f64(opos) + o0 * vx + o1 * vy, load_f64(opos + 8) + o3 * vx + o4 * vy
-    if z_high - z_low <= -best:
-        return -1
-    best_nx, best_ny = best_ex, best_ey
-    if best_side == 1:
-        best_nx, best_ny = -best_nx, -best_ny
-        half = -0.5 * best
-    else:
-        half = 0.5 * best
-    store_f64(con + _P_DIST, best)
-    store_f64(con + _P_POS, best_vx - half * best_nx)
-    store_f64(con + _P_POS + 8, best_vy - half * best_ny)
-    store_f64(con + _P_POS + 16, 0.5 * (z_low + z_high))
-    store_f64(con + _P_NORMAL, best_nx)
-    store_f64(con + _P_NORMAL + 8, best_ny)
-    store_f64(con + _P_NORMAL + 16, 0.0)
-    store_f64(con + _P_TANGENT, 0.0)
-    store_f64(con + _P_TANGENT + 8, 0.0)
-    store_f64(con + _P_TANGENT + 16, 0.0)
-    return 1
 
 
 @njit(cache=True, inline="always")
@@ -211,7 +128,7 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
         compiled_in = (_M_NUSER_GEOM, _M_BODYID, _M_USER, _M_MARGIN, _M_NUMERIC_ADR, _M_NUMERIC_DATA, _D_XPOS,
                        _D_XMAT, _P_DIST, _P_POS, _P_NORMAL, _P_TANGENT, _P_SIZE, PROXY_SIZE, TOOTH_SIZE, CIRCLE,
                        PRETEST_AT, EXACT_AT, MAX_CONTACTS, int(PROXY_MAGIC - 1099511627776.0),
-                       int(round(TILT * 1e15)))  # fmt: skip
+                       int(round(TILT * 1e15)), _CALLEES)  # fmt: skip
         return compiled_in[g2] if 0 <= g2 < len(compiled_in) else -1
     n_user = load_ptr(m + _M_NUSER_GEOM)  # mjtSize
     if n_user < PROXY_SIZE:
@@ -265,11 +182,13 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
             wx, wy = p2x + o0 * cx + o1 * cy - w1x, p2y + o3 * cx + o4 * cy - w1y
             if wx * wx + wy * wy >= (rad1 + rad2 + limit) * (rad1 + rad2 + limit):
                 continue
-            if _apart(t1 + 8 * PRETEST_AT, mat1, pos1, t2 + 8 * PRETEST_AT, mat2, pos2, limit):
+            if polygons_apart(t1 + 8 * PRETEST_AT, mat1, pos1, t2 + 8 * PRETEST_AT, mat2, pos2, limit):
                 continue
             if written == MAX_CONTACTS:
                 return written  # MuJoCo has room for no more (mj_maxContact of two boxes)
-            got = _exact(t1 + 8 * EXACT_AT, mat1, pos1, t2 + 8 * EXACT_AT, mat2, pos2, con + _P_SIZE * written)
-            if got > 0:
+            # 1 written; 0 apart; -1 (faces overlapping along z by less than the depth: no flank
+            # contact, not in a gear train on parallel axes) no contact either
+            if exact_contact(t1 + 8 * EXACT_AT, mat1, pos1, t2 + 8 * EXACT_AT, mat2, pos2,
+                             con + _P_SIZE * written, 0.0) > 0:  # fmt: skip
                 written += 1
     return written

@@ -17,9 +17,9 @@ functions, ``mjCOLLISIONFUNC[mjGEOM_BOX][mjGEOM_BOX]``, which for a pair of prox
    keeps the ones whose bounding circle reaches into the circle holding the other gear's
    teeth, and of those the pairs whose circles overlap and whose pre-test polygons are not
    apart;
-2. writes the exact contact of each penetrating pair (the exact narrow phase's arithmetic,
-   operation for operation) in ascending (tooth of geom 1, tooth of geom 2) order, at most
-   :data:`MAX_CONTACTS` (MuJoCo's room for two boxes).
+2. writes the exact contact of each penetrating pair (the exact narrow phase's own compiled
+   function, ``_narrow_kernel.exact_contact``) in ascending (tooth of geom 1, tooth of geom 2)
+   order, at most :data:`MAX_CONTACTS` (MuJoCo's room for two boxes).
 
 MuJoCo sorts the contacts of a body pair by their geom ids (a stable sort), and in the tooth
 model geom 1 is always the load's tooth and geom 2 the pinion's: so the proxy model's contacts
