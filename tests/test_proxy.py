@@ -174,7 +174,7 @@ def test_offsets_that_disagree_keep_it_out(restored, monkeypatch) -> None:
 
     proxy.uninstall()
     offsets = list(_proxy_kernel.offsets())
-    offsets[4] += 8
+    offsets[3] += 8
     monkeypatch.setattr(_proxy_kernel, "offsets", lambda: tuple(offsets))
     assert "numeric_adr offset disagrees" in proxy.install() and not proxy.installed()
 

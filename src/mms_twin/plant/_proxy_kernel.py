@@ -38,17 +38,17 @@ from mms_twin.plant.proxy import (
 FALLBACK_SYMBOL = "mms_twin_mjc_boxbox_fallback"
 """The C symbol the kernel calls for pairs it leaves to MuJoCo (bound to ``mjc_BoxBox``)."""
 
-LAYOUT_NAMES = ("nuser_geom", "geom_bodyid", "geom_user", "geom_margin", "numeric_adr", "numeric_data",
+LAYOUT_NAMES = ("nuser_geom", "geom_bodyid", "geom_user", "numeric_adr", "numeric_data",
                 "xpos", "xmat", "mjPreContact.dist", "mjPreContact.pos", "mjPreContact.normal",
                 "mjPreContact.tangent", "sizeof(mjPreContact)")  # fmt: skip
-"""What the kernel reads or writes: mjModel's fields (the first six), mjData's, mjPreContact's."""
+"""What the kernel reads or writes: mjModel's fields (the first five), mjData's, mjPreContact's."""
 
 
 def offsets() -> tuple[int, ...]:
     """Byte offsets of :data:`LAYOUT_NAMES` in this MuJoCo's structs, then sizeof(mjPreContact)."""
     model, data, pre = struct_layout("mjModel"), struct_layout("mjData"), struct_layout("mjPreContact")
-    return (tuple(model[n] for n in LAYOUT_NAMES[:6]) + tuple(data[n] for n in LAYOUT_NAMES[6:8])
-            + tuple(pre[n.removeprefix("mjPreContact.")] for n in LAYOUT_NAMES[8:12]) + (pre["__size__"],))  # fmt: skip
+    return (tuple(model[n] for n in LAYOUT_NAMES[:5]) + tuple(data[n] for n in LAYOUT_NAMES[5:7])
+            + tuple(pre[n.removeprefix("mjPreContact.")] for n in LAYOUT_NAMES[7:11]) + (pre["__size__"],))  # fmt: skip
 
 
 def callees_stamp() -> int:
@@ -73,7 +73,7 @@ def constants() -> tuple[int, ...]:
 _CALLEES = callees_stamp()
 
 
-(_M_NUSER_GEOM, _M_BODYID, _M_USER, _M_MARGIN, _M_NUMERIC_ADR, _M_NUMERIC_DATA, _D_XPOS, _D_XMAT,
+(_M_NUSER_GEOM, _M_BODYID, _M_USER, _M_NUMERIC_ADR, _M_NUMERIC_DATA, _D_XPOS, _D_XMAT,
  _P_DIST, _P_POS, _P_NORMAL, _P_TANGENT, _P_SIZE) = offsets()  # fmt: skip
 
 
@@ -125,7 +125,7 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
     contacts to ``con`` and returns how many. ``g1 = -1`` returns the compiled-in value number
     ``g2`` of :func:`offsets` + :func:`constants` instead."""
     if g1 < 0:
-        compiled_in = (_M_NUSER_GEOM, _M_BODYID, _M_USER, _M_MARGIN, _M_NUMERIC_ADR, _M_NUMERIC_DATA, _D_XPOS,
+        compiled_in = (_M_NUSER_GEOM, _M_BODYID, _M_USER, _M_NUMERIC_ADR, _M_NUMERIC_DATA, _D_XPOS,
                        _D_XMAT, _P_DIST, _P_POS, _P_NORMAL, _P_TANGENT, _P_SIZE, PROXY_SIZE, TOOTH_SIZE, CIRCLE,
                        PRETEST_AT, EXACT_AT, MAX_CONTACTS, int(PROXY_MAGIC - 1099511627776.0),
                        int(round(TILT * 1e15)), _CALLEES)  # fmt: skip
@@ -152,8 +152,10 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
     teeth1 = data + 8 * load_i32(adr + 4 * int(load_f64(row1 + 8)))
     teeth2 = data + 8 * load_i32(adr + 4 * int(load_f64(row2 + 8)))
     reach1, reach2 = load_f64(row1 + 48), load_f64(row2 + 48)  # circles holding each gear's teeth
-    margins = load_ptr(m + _M_MARGIN)
-    limit = max(load_f64(margins + 8 * g1), load_f64(margins + 8 * g2))
+    # the pair's margin as MuJoCo gives it (the larger geom margin, or the override's): the
+    # filters keep every pair within it; a contact is written only below zero distance, as the
+    # proxy model is made only without a margin (plant/proxy.py)
+    limit = margin
     lo1, count1, n1 = _window(row1, mat1, pos1, pos2)
     lo2, count2, n2 = _window(row2, mat2, pos2, pos1)
     r0, r1, r3, r4 = load_f64(mat1), load_f64(mat1 + 8), load_f64(mat1 + 24), load_f64(mat1 + 32)

@@ -175,7 +175,7 @@ _CHECK_XML = """
   <size nuser_geom="3"/>
   <custom><numeric name="n" data="1 2 3"/></custom>
   <worldbody>
-    <body pos="0 0 0.1"><joint type="hinge" axis="0 0 1"/><geom size="0.05" user="1 2 3" margin="0.25"/></body>
+    <body pos="0 0 0.1"><joint type="hinge" axis="0 0 1"/><geom size="0.05" user="1 2 3"/></body>
   </worldbody>
 </mujoco>
 """
@@ -191,8 +191,8 @@ def _check_offsets(expected: tuple[int, ...]) -> str:
     m, d = model._address, data._address
     if ctypes.c_int64.from_address(m + expected[0]).value != model.nuser_geom:
         return f"the proxy function's {LAYOUT_NAMES[0]} offset disagrees with the bindings"
-    arrays = ((1, m, model.geom_bodyid), (2, m, model.geom_user), (3, m, model.geom_margin),
-              (4, m, model.numeric_adr), (5, m, model.numeric_data), (6, d, data.xpos), (7, d, data.xmat))  # fmt: skip
+    arrays = ((1, m, model.geom_bodyid), (2, m, model.geom_user), (3, m, model.numeric_adr),
+              (4, m, model.numeric_data), (5, d, data.xpos), (6, d, data.xmat))  # fmt: skip
     for i, base, array in arrays:
         if ctypes.c_void_p.from_address(base + expected[i]).value != array.ctypes.data:
             return f"the proxy function's {LAYOUT_NAMES[i]} offset disagrees with the bindings"
