@@ -52,7 +52,7 @@ from numba.extending import intrinsic
 from mms_twin._jit import register_sources
 
 __all__ = [
-    "CApi", "MjLayout", "call_int_p", "call_void_pp", "capi", "load_f64", "load_i32",
+    "CApi", "MjLayout", "call_int_p", "call_void_pp", "capi", "collision_call", "load_f64", "load_i32",
     "load_ptr", "mjdata_layout", "store_f64", "struct_layout", "verify",
 ]
 
@@ -133,6 +133,32 @@ def call_int_p(typingctx: Any, function: Any, first: Any) -> Any:
         return builder.call(fn, [builder.inttoptr(args[1], vp)])
 
     return types.int32(types.intp, types.intp), codegen
+
+
+def collision_call(symbol: str) -> Any:
+    """A numba intrinsic ``call(m, d, con, g1, g2, margin)`` of the ``mjfCollision`` C function
+    named ``symbol`` (all but ``g1``, ``g2`` and ``margin`` integer addresses; returns its int).
+    The name must be bound to the function's address (``llvmlite.binding.add_symbol``) before a
+    kernel that uses it is compiled or loaded from numba's cache: the cached machine code holds
+    the name, not the address. The twin's collision functions hand the pairs they leave to
+    MuJoCo back through it (plant/narrow.py, plant/proxy.py)."""
+
+    @intrinsic
+    def call(typingctx: Any, m: Any, d: Any, con: Any, g1: Any, g2: Any, margin: Any) -> Any:
+        from llvmlite import ir
+        from numba.core import cgutils
+
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            vp = ir.IntType(8).as_pointer()
+            fnty = ir.FunctionType(ir.IntType(32), [vp, vp, vp, ir.IntType(32), ir.IntType(32), ir.DoubleType()])
+            fn = cgutils.get_or_insert_function(builder.module, fnty, symbol)
+            return builder.call(fn, [builder.inttoptr(args[0], vp), builder.inttoptr(args[1], vp),
+                                     builder.inttoptr(args[2], vp), args[3], args[4], args[5]])  # fmt: skip
+
+        return types.int32(types.intp, types.intp, types.intp, types.int32, types.int32, types.float64), codegen
+
+    register_sources(call, __file__)
+    return call
 
 
 # A kernel that uses these is compiled again when this file changes (mms_twin._jit's stamp).

@@ -21,14 +21,11 @@ from __future__ import annotations
 
 import math
 import zlib
-from typing import Any
 
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
 
-from mms_twin._jit import register_sources
 from mms_twin.plant import _capi, _narrow_kernel, _pretest_kernel
-from mms_twin.plant._capi import load_f64, load_i32, load_ptr, struct_layout
+from mms_twin.plant._capi import collision_call, load_f64, load_i32, load_ptr, struct_layout
 from mms_twin.plant._narrow_kernel import exact_contact
 from mms_twin.plant._pretest_kernel import polygons_apart
 from mms_twin.plant.proxy import (
@@ -77,23 +74,8 @@ _CALLEES = callees_stamp()
  _P_DIST, _P_POS, _P_NORMAL, _P_TANGENT, _P_SIZE) = offsets()  # fmt: skip
 
 
-@intrinsic
-def _fallback(typingctx: Any, m: Any, d: Any, con: Any, g1: Any, g2: Any, margin: Any) -> Any:
-    """``mjc_BoxBox(m, d, con, g1, g2, margin)`` through :data:`FALLBACK_SYMBOL`."""
-    from llvmlite import ir
-    from numba.core import cgutils
-
-    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
-        vp = ir.IntType(8).as_pointer()
-        fnty = ir.FunctionType(ir.IntType(32), [vp, vp, vp, ir.IntType(32), ir.IntType(32), ir.DoubleType()])
-        fn = cgutils.get_or_insert_function(builder.module, fnty, FALLBACK_SYMBOL)
-        return builder.call(fn, [builder.inttoptr(args[0], vp), builder.inttoptr(args[1], vp),
-                                 builder.inttoptr(args[2], vp), args[3], args[4], args[5]])  # fmt: skip
-
-    return types.int32(types.intp, types.intp, types.intp, types.int32, types.int32, types.float64), codegen
-
-
-register_sources(_fallback, __file__)
+_fallback = collision_call(FALLBACK_SYMBOL)
+"""``mjc_BoxBox(m, d, con, g1, g2, margin)`` through :data:`FALLBACK_SYMBOL`."""
 
 
 @njit(cache=True, inline="always")
