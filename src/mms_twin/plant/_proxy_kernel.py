@@ -35,17 +35,16 @@ from mms_twin.plant.proxy import (
 FALLBACK_SYMBOL = "mms_twin_mjc_boxbox_fallback"
 """The C symbol the kernel calls for pairs it leaves to MuJoCo (bound to ``mjc_BoxBox``)."""
 
-LAYOUT_NAMES = ("nuser_geom", "geom_bodyid", "geom_user", "numeric_adr", "numeric_data",
-                "xpos", "xmat", "mjPreContact.dist", "mjPreContact.pos", "mjPreContact.normal",
-                "mjPreContact.tangent", "sizeof(mjPreContact)")  # fmt: skip
-"""What the kernel reads or writes: mjModel's fields (the first five), mjData's, mjPreContact's."""
+LAYOUT_NAMES = ("nuser_geom", "geom_bodyid", "geom_user", "numeric_adr", "numeric_data", "xpos", "xmat",
+                "sizeof(mjPreContact)")  # fmt: skip
+"""What the kernel reads: mjModel's fields (the first five), mjData's, and the stride of the
+contacts it writes (their fields are ``_narrow_kernel.exact_contact``'s)."""
 
 
 def offsets() -> tuple[int, ...]:
-    """Byte offsets of :data:`LAYOUT_NAMES` in this MuJoCo's structs, then sizeof(mjPreContact)."""
+    """Byte offsets of :data:`LAYOUT_NAMES` in this MuJoCo's structs, the last sizeof(mjPreContact)."""
     model, data, pre = struct_layout("mjModel"), struct_layout("mjData"), struct_layout("mjPreContact")
-    return (tuple(model[n] for n in LAYOUT_NAMES[:5]) + tuple(data[n] for n in LAYOUT_NAMES[5:7])
-            + tuple(pre[n.removeprefix("mjPreContact.")] for n in LAYOUT_NAMES[7:11]) + (pre["__size__"],))  # fmt: skip
+    return tuple(model[n] for n in LAYOUT_NAMES[:5]) + tuple(data[n] for n in LAYOUT_NAMES[5:7]) + (pre["__size__"],)
 
 
 def callees_stamp() -> int:
@@ -70,8 +69,7 @@ def constants() -> tuple[int, ...]:
 _CALLEES = callees_stamp()
 
 
-(_M_NUSER_GEOM, _M_BODYID, _M_USER, _M_NUMERIC_ADR, _M_NUMERIC_DATA, _D_XPOS, _D_XMAT,
- _P_DIST, _P_POS, _P_NORMAL, _P_TANGENT, _P_SIZE) = offsets()  # fmt: skip
+(_M_NUSER_GEOM, _M_BODYID, _M_USER, _M_NUMERIC_ADR, _M_NUMERIC_DATA, _D_XPOS, _D_XMAT, _P_SIZE) = offsets()
 
 
 _fallback = collision_call(FALLBACK_SYMBOL)
@@ -108,7 +106,7 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
     ``g2`` of :func:`offsets` + :func:`constants` instead."""
     if g1 < 0:
         compiled_in = (_M_NUSER_GEOM, _M_BODYID, _M_USER, _M_NUMERIC_ADR, _M_NUMERIC_DATA, _D_XPOS,
-                       _D_XMAT, _P_DIST, _P_POS, _P_NORMAL, _P_TANGENT, _P_SIZE, PROXY_SIZE, TOOTH_SIZE, CIRCLE,
+                       _D_XMAT, _P_SIZE, PROXY_SIZE, TOOTH_SIZE, CIRCLE,
                        PRETEST_AT, EXACT_AT, MAX_CONTACTS, int(PROXY_MAGIC - 1099511627776.0),
                        int(round(TILT * 1e15)), _CALLEES)  # fmt: skip
         return compiled_in[g2] if 0 <= g2 < len(compiled_in) else -1
@@ -134,10 +132,9 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
     teeth1 = data + 8 * load_i32(adr + 4 * int(load_f64(row1 + 8)))
     teeth2 = data + 8 * load_i32(adr + 4 * int(load_f64(row2 + 8)))
     reach1, reach2 = load_f64(row1 + 48), load_f64(row2 + 48)  # circles holding each gear's teeth
-    # the pair's margin as MuJoCo gives it (the larger geom margin, or the override's): the
-    # filters keep every pair within it; a contact is written only below zero distance, as the
-    # proxy model is made only without a margin (plant/proxy.py)
-    limit = margin
+    # ``margin`` is the pair's as MuJoCo gives it (the larger geom margin, or the override's):
+    # the filters below keep every pair within it; a contact is written only below zero
+    # distance, as the proxy model is made only without a margin (plant/proxy.py)
     lo1, count1, n1 = _window(row1, mat1, pos1, pos2)
     lo2, count2, n2 = _window(row2, mat2, pos2, pos1)
     r0, r1, r3, r4 = load_f64(mat1), load_f64(mat1 + 8), load_f64(mat1 + 24), load_f64(mat1 + 32)
@@ -164,9 +161,9 @@ def collide(m, d, con, g1, g2, margin):  # type: ignore[no-untyped-def]
             t2 = teeth2 + 8 * TOOTH_SIZE * _sorted_tooth(lo2, count2, n2, i2)
             cx, cy, rad2 = load_f64(t2), load_f64(t2 + 8), load_f64(t2 + 16)
             wx, wy = p2x + o0 * cx + o1 * cy - w1x, p2y + o3 * cx + o4 * cy - w1y
-            if wx * wx + wy * wy >= (rad1 + rad2 + limit) * (rad1 + rad2 + limit):
+            if wx * wx + wy * wy >= (rad1 + rad2 + margin) * (rad1 + rad2 + margin):
                 continue
-            if polygons_apart(t1 + 8 * PRETEST_AT, mat1, pos1, t2 + 8 * PRETEST_AT, mat2, pos2, limit):
+            if polygons_apart(t1 + 8 * PRETEST_AT, mat1, pos1, t2 + 8 * PRETEST_AT, mat2, pos2, margin):
                 continue
             if written == MAX_CONTACTS:
                 return written  # MuJoCo has room for no more (mj_maxContact of two boxes)

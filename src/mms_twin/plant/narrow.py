@@ -41,14 +41,13 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import threading
 from typing import Any
 
 import mujoco
 import numpy as np
 import numpy.typing as npt
 
-from mms_twin.plant import pretest
+from mms_twin.plant import _collision_slot, pretest
 
 __all__ = [
     "EXACT", "EXACT_HEADER", "MAX_VERTICES", "STRIDE", "USER_SIZE", "contact", "install", "installed",
@@ -195,37 +194,19 @@ def contact(model: mujoco.MjModel, data: mujoco.MjData, g1: int, g2: int) -> tup
 @functools.lru_cache(maxsize=1)
 def _slot() -> ctypes.c_void_p:
     """``mjCOLLISIONFUNC[mjGEOM_MESH][mjGEOM_MESH]`` in the library the bindings loaded."""
-    from mms_twin.plant import _capi
-
-    table = ctypes.addressof(ctypes.c_void_p.in_dll(_capi._library(), "mjCOLLISIONFUNC"))
-    types, mesh = int(mujoco.mjtGeom.mjNGEOMTYPES), int(mujoco.mjtGeom.mjGEOM_MESH)
-    return ctypes.c_void_p.from_address(table + ctypes.sizeof(ctypes.c_void_p) * (mesh * types + mesh))
+    mesh = int(mujoco.mjtGeom.mjGEOM_MESH)
+    return _collision_slot.slot_address(mesh, mesh)
 
 
 @functools.lru_cache(maxsize=1)
 def _mjc_convex() -> int:
     """The address of MuJoCo's ``mjc_Convex`` (what the slot holds before :func:`install`)."""
-    from mms_twin.plant import _capi
-
-    return ctypes.cast(_capi._library().mjc_Convex, ctypes.c_void_p).value or 0
-
-
-_lock = threading.Lock()
-_function: Any = None
-_reason = "not installed"
-_bound = False
+    return _collision_slot.mujoco_function("mjc_Convex")
 
 
 def _compiled(cache: bool) -> Any:
     """The numba ``cfunc`` of ``_narrow_kernel.collide`` (from numba's cache if ``cache``)."""
-    from mms_twin._jit import numba_module
-
-    numba = numba_module()
-    from mms_twin.plant import _narrow_kernel as kernel
-
-    t = numba.types
-    signature = t.int32(t.intp, t.intp, t.intp, t.int32, t.int32, t.float64)
-    return numba.cfunc(signature, nopython=True, cache=cache)(kernel.collide)
+    return _collision_slot.compile_collision(_KERNEL, cache)
 
 
 _CHECK_XML = """
@@ -243,79 +224,37 @@ def _check_offsets(expected: tuple[int, ...]) -> str:
     ``nuser_geom`` in a small model, else what disagrees."""
     from mms_twin.plant._narrow_kernel import LAYOUT_NAMES
 
-    model = mujoco.MjModel.from_xml_string(_CHECK_XML)
-    data = mujoco.MjData(model)
-    m, d = model._address, data._address
-    if ctypes.c_int64.from_address(m + expected[0]).value != model.nuser_geom:
-        return f"the narrow phase's {LAYOUT_NAMES[0]} offset disagrees with the bindings"
-    for i, base, array in ((1, m, model.geom_bodyid), (2, m, model.geom_user), (3, d, data.xpos), (4, d, data.xmat)):
-        if ctypes.c_void_p.from_address(base + expected[i]).value != array.ctypes.data:
-            return f"the narrow phase's {LAYOUT_NAMES[i]} offset disagrees with the bindings"
-    return ""
+    def arrays(model: mujoco.MjModel, data: mujoco.MjData) -> list[tuple[int, int, np.ndarray]]:
+        m, d = model._address, data._address
+        return [(1, m, model.geom_bodyid), (2, m, model.geom_user), (3, d, data.xpos), (4, d, data.xmat)]
+
+    return _collision_slot.check_offsets(expected, LAYOUT_NAMES, _CHECK_XML, arrays, "the narrow phase's")
+
+
+_KERNEL = "mms_twin.plant._narrow_kernel"
+_hook = _collision_slot.CollisionSlot(
+    pair="mesh : mesh", name="narrow phase", source="narrow.py", slot=lambda: _slot(),
+    original=lambda: _mjc_convex(), compiled=lambda cache: _compiled(cache),
+    check=lambda expected: _check_offsets(expected), kernel=_KERNEL,
+)  # fmt: skip
 
 
 def install() -> str:
     """Install the exact tooth-pair narrow phase in ``mjCOLLISIONFUNC[mesh][mesh]`` (once per
-    process; idempotent).
+    process; idempotent; plant/_collision_slot.py).
 
     Returns "" when it is installed, else why not: the library or its table not found, the slot
     holding a function other than MuJoCo's ``mjc_Convex`` (it is kept), or the compiled function
     failing its check. Safe from any thread; other models' physics is unchanged either way.
     """
-    global _function, _reason, _bound
-    with _lock:
-        if _function is not None:
-            return "" if installed() else _reason
-        try:
-            slot, convex = _slot(), _mjc_convex()
-        except (OSError, ValueError, AttributeError) as err:
-            _reason = f"MuJoCo's collision table not found ({err})"
-            return _reason
-        if not convex or slot.value != convex:
-            _reason = "MuJoCo's mesh : mesh collision function was replaced by someone else; it is kept"
-            return _reason
-        from mms_twin._jit import checked_cfunc
-        from mms_twin.plant._narrow_kernel import FALLBACK_SYMBOL, constants, offsets
-
-        problem = _check_offsets(offsets())
-        if problem:
-            _reason = problem
-            return _reason
-        expected = offsets() + constants()
-        try:
-            if not _bound:
-                # the name the compiled code calls for the pairs it leaves to MuJoCo, bound
-                # before the code is compiled or loaded from the cache
-                import llvmlite.binding
-
-                llvmlite.binding.add_symbol(FALLBACK_SYMBOL, convex)
-                _bound = True
-
-            def reported(fn: Any) -> tuple[int, ...]:
-                return tuple(fn.ctypes(0, 0, 0, -1, i, 0.0) for i in range(len(expected)))
-
-            function = checked_cfunc(_compiled, reported, expected)  # a stale cache entry compiled again
-            if function is None:
-                _reason = "the compiled narrow phase disagrees with mujoco.introspect's layout or narrow.py"
-                return _reason
-        except Exception as err:  # noqa: BLE001 - without it the physics is MuJoCo's own, slower
-            _reason = f"the narrow phase did not compile ({type(err).__name__}: {err})"
-            return _reason
-        _function = function  # kept alive: MuJoCo holds only its address
-        slot.value = function.address
-        _reason = ""
-        return ""
+    return _hook.install()
 
 
 def installed() -> bool:
     """Whether ``mjCOLLISIONFUNC[mesh][mesh]`` is the exact narrow phase now."""
-    return _function is not None and _slot().value == _function.address
+    return _hook.installed()
 
 
 def uninstall() -> None:
     """Put MuJoCo's ``mjc_Convex`` back in the slot if the exact narrow phase is there."""
-    global _function, _reason
-    with _lock:
-        if installed():
-            _slot().value = _mjc_convex()
-        _function, _reason = None, "not installed"
+    _hook.uninstall()

@@ -39,14 +39,13 @@ from __future__ import annotations
 import ctypes
 import functools
 import math
-import threading
 from typing import Any
 
 import mujoco
 import numpy as np
 import numpy.typing as npt
 
-from mms_twin.plant import narrow, pretest
+from mms_twin.plant import _collision_slot, narrow, pretest
 
 __all__ = [
     "CIRCLE", "EXACT_AT", "MAX_CONTACTS", "PRETEST_AT", "PROXY_MAGIC", "PROXY_SIZE", "TOOTH_SIZE",
@@ -137,37 +136,19 @@ def proxy_row(numeric_id: int, teeth: npt.NDArray[np.float64], first_angle: floa
 @functools.lru_cache(maxsize=1)
 def _slot() -> ctypes.c_void_p:
     """``mjCOLLISIONFUNC[mjGEOM_BOX][mjGEOM_BOX]`` in the library the bindings loaded."""
-    from mms_twin.plant import _capi
-
-    table = ctypes.addressof(ctypes.c_void_p.in_dll(_capi._library(), "mjCOLLISIONFUNC"))
-    types, box = int(mujoco.mjtGeom.mjNGEOMTYPES), int(mujoco.mjtGeom.mjGEOM_BOX)
-    return ctypes.c_void_p.from_address(table + ctypes.sizeof(ctypes.c_void_p) * (box * types + box))
+    box = int(mujoco.mjtGeom.mjGEOM_BOX)
+    return _collision_slot.slot_address(box, box)
 
 
 @functools.lru_cache(maxsize=1)
 def _mjc_boxbox() -> int:
     """The address of MuJoCo's ``mjc_BoxBox`` (what the slot holds before :func:`install`)."""
-    from mms_twin.plant import _capi
-
-    return ctypes.cast(_capi._library().mjc_BoxBox, ctypes.c_void_p).value or 0
-
-
-_lock = threading.Lock()
-_function: Any = None
-_reason = "not installed"
-_bound = False
+    return _collision_slot.mujoco_function("mjc_BoxBox")
 
 
 def _compiled(cache: bool) -> Any:
     """The numba ``cfunc`` of ``_proxy_kernel.collide`` (from numba's cache if ``cache``)."""
-    from mms_twin._jit import numba_module
-
-    numba = numba_module()
-    from mms_twin.plant import _proxy_kernel as kernel
-
-    t = numba.types
-    signature = t.int32(t.intp, t.intp, t.intp, t.int32, t.int32, t.float64)
-    return numba.cfunc(signature, nopython=True, cache=cache)(kernel.collide)
+    return _collision_slot.compile_collision(_KERNEL, cache)
 
 
 _CHECK_XML = """
@@ -186,75 +167,35 @@ def _check_offsets(expected: tuple[int, ...]) -> str:
     ``nuser_geom`` in a small model, else what disagrees."""
     from mms_twin.plant._proxy_kernel import LAYOUT_NAMES
 
-    model = mujoco.MjModel.from_xml_string(_CHECK_XML)
-    data = mujoco.MjData(model)
-    m, d = model._address, data._address
-    if ctypes.c_int64.from_address(m + expected[0]).value != model.nuser_geom:
-        return f"the proxy function's {LAYOUT_NAMES[0]} offset disagrees with the bindings"
-    arrays = ((1, m, model.geom_bodyid), (2, m, model.geom_user), (3, m, model.numeric_adr),
-              (4, m, model.numeric_data), (5, d, data.xpos), (6, d, data.xmat))  # fmt: skip
-    for i, base, array in arrays:
-        if ctypes.c_void_p.from_address(base + expected[i]).value != array.ctypes.data:
-            return f"the proxy function's {LAYOUT_NAMES[i]} offset disagrees with the bindings"
-    return ""
+    def arrays(model: mujoco.MjModel, data: mujoco.MjData) -> list[tuple[int, int, np.ndarray]]:
+        m, d = model._address, data._address
+        return [(1, m, model.geom_bodyid), (2, m, model.geom_user), (3, m, model.numeric_adr),
+                (4, m, model.numeric_data), (5, d, data.xpos), (6, d, data.xmat)]  # fmt: skip
+
+    return _collision_slot.check_offsets(expected, LAYOUT_NAMES, _CHECK_XML, arrays, "the proxy function's")
+
+
+_KERNEL = "mms_twin.plant._proxy_kernel"
+_hook = _collision_slot.CollisionSlot(
+    pair="box : box", name="proxy function", source="proxy.py", slot=lambda: _slot(),
+    original=lambda: _mjc_boxbox(), compiled=lambda cache: _compiled(cache),
+    check=lambda expected: _check_offsets(expected), kernel=_KERNEL,
+)  # fmt: skip
 
 
 def install() -> str:
     """Install the gear-proxy function in ``mjCOLLISIONFUNC[box][box]`` (once per process;
-    idempotent). Returns "" when it is installed, else why not (as :func:`narrow.install`).
-    Other models' boxes collide as before (MuJoCo's ``mjc_BoxBox``), bit for bit."""
-    global _function, _reason, _bound
-    with _lock:
-        if _function is not None:
-            return "" if installed() else _reason
-        try:
-            slot, boxbox = _slot(), _mjc_boxbox()
-        except (OSError, ValueError, AttributeError) as err:
-            _reason = f"MuJoCo's collision table not found ({err})"
-            return _reason
-        if not boxbox or slot.value != boxbox:
-            _reason = "MuJoCo's box : box collision function was replaced by someone else; it is kept"
-            return _reason
-        from mms_twin._jit import checked_cfunc
-        from mms_twin.plant._proxy_kernel import FALLBACK_SYMBOL, constants, offsets
-
-        problem = _check_offsets(offsets())
-        if problem:
-            _reason = problem
-            return _reason
-        expected = offsets() + constants()
-        try:
-            if not _bound:
-                import llvmlite.binding
-
-                llvmlite.binding.add_symbol(FALLBACK_SYMBOL, boxbox)
-                _bound = True
-
-            def reported(fn: Any) -> tuple[int, ...]:
-                return tuple(fn.ctypes(0, 0, 0, -1, i, 0.0) for i in range(len(expected)))
-
-            function = checked_cfunc(_compiled, reported, expected)
-            if function is None:
-                _reason = "the compiled proxy function disagrees with mujoco.introspect's layout or proxy.py"
-                return _reason
-        except Exception as err:  # noqa: BLE001 - without it a twin uses the tooth model
-            _reason = f"the proxy function did not compile ({type(err).__name__}: {err})"
-            return _reason
-        _function = function  # kept alive: MuJoCo holds only its address
-        slot.value = function.address
-        _reason = ""
-        return ""
+    idempotent; plant/_collision_slot.py). Returns "" when it is installed, else why not (as
+    :func:`narrow.install`). Other models' boxes collide as before (MuJoCo's ``mjc_BoxBox``),
+    bit for bit."""
+    return _hook.install()
 
 
 def installed() -> bool:
     """Whether ``mjCOLLISIONFUNC[box][box]`` is the gear-proxy function now."""
-    return _function is not None and _slot().value == _function.address
+    return _hook.installed()
 
 
 def uninstall() -> None:
     """Put MuJoCo's ``mjc_BoxBox`` back in the slot if the proxy function is there."""
-    global _function, _reason
-    with _lock:
-        if installed():
-            _slot().value = _mjc_boxbox()
-        _function, _reason = None, "not installed"
+    _hook.uninstall()
