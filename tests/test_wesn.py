@@ -149,3 +149,50 @@ def test_reset_keeps_reservoir_and_restarts_identically():
 def test_disabled_network_outputs_zero():
     net = _net(enabled=False)
     assert net.step(np.array([0.5, 0.5]), 1.0) == 0.0 and net.weight_norm == 0.0
+
+
+def _reference_step(net, x, w_hat, z, error):
+    """The module's equations in plain Python, each neuron's sum taken on its own, j ascending."""
+    p = net.params
+    w_in, w_res, c = net.input_weights, net.reservoir_weights, net.centers
+    x_new = []
+    for i in range(p.n_reservoir):
+        s = -c[i]
+        for j in range(len(z)):
+            s += w_in[i, j] * z[j]
+        for j in range(p.n_reservoir):
+            s += w_res[i, j] * x[j]
+        g = math.exp(-0.5 * s * s)
+        x_new.append((1.0 - s * s) * g if p.activation == "mexican_hat" else math.cos(p.morlet_frequency * s) * g)
+    gain_dt, leak = p.learning_rate * net.period, math.exp(-p.learning_rate * p.sigma * net.period)
+    out = 0.0
+    for i in range(p.n_reservoir):
+        w_hat[i] = w_hat[i] * leak - gain_dt * x_new[i] * error
+        out += w_hat[i] * x_new[i]
+    return out, x_new
+
+
+@pytest.mark.parametrize("activation, n", [("mexican_hat", 20), ("morlet", 7), ("mexican_hat", 1)])
+def test_step_rounds_as_the_neuron_sums_taken_one_by_one(activation, n):
+    # The kernel advances all N sums side by side over transposed weights (for speed); that is
+    # only allowed because each neuron's sum is still added up in the documented order, so
+    # the result is the same to the bit as the plain per-neuron loop.
+    net = _net(5, activation=activation, n_reservoir=n)
+    x, w_hat = [0.0] * n, [0.0] * n
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        z = rng.uniform(-1.0, 1.0, 2)
+        error = float(rng.normal(scale=0.05))
+        expected, x = _reference_step(net, x, w_hat, z, error)
+        assert net.step(z, error) == expected
+        assert net.state.tolist() == x
+        assert net.weights.tolist() == w_hat
+
+
+def test_weights_are_read_only_views_of_what_the_kernel_reads():
+    net = _net(2)
+    with pytest.raises(ValueError, match="read-only"):
+        net.reservoir_weights[0, 0] = 1.0
+    with pytest.raises(ValueError, match="read-only"):
+        net.input_weights[0, 0] = 1.0
+    assert net.reservoir_weights.shape == (20, 20) and net.input_weights.shape == (20, 2)

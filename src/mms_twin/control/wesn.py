@@ -163,8 +163,8 @@ def morlet(s: npt.ArrayLike, omega0: float = 1.75) -> npt.NDArray[np.float64]:
 def _wesn_tick(
     x: npt.NDArray[np.float64],
     x_new: npt.NDArray[np.float64],
-    w_in: npt.NDArray[np.float64],
-    w_res: npt.NDArray[np.float64],
+    w_in_t: npt.NDArray[np.float64],
+    w_res_t: npt.NDArray[np.float64],
     centers: npt.NDArray[np.float64],
     z: npt.NDArray[np.float64],
     w_hat: npt.NDArray[np.float64],
@@ -175,14 +175,29 @@ def _wesn_tick(
     omega0: float,
     learn: bool,
 ) -> tuple[float, float]:
+    """One step of the network (module notes) on its arrays, in place: X_k into ``x`` (via
+    ``x_new``), Ŵ into ``w_hat``; returns (F̂_k, ‖Ŵ‖₂). ``w_in_t`` and ``w_res_t`` are W_inᵀ
+    (m, N) and Wᵀ (N, N), C-contiguous.
+
+    Every neuron's sum −c_i + Σ_j W_in[i,j]·Z_j + Σ_j W[i,j]·X_j is added up in this order, j
+    ascending; the N sums are advanced side by side (one column j at a time, over the
+    transposed weights) rather than one after the other, so they do not wait on each other's
+    additions (about 2x faster at N = 20) and round exactly as sums taken one by one.
+    """
     n = x.shape[0]
     m = z.shape[0]
     for i in range(n):
-        s = -centers[i]
-        for j in range(m):
-            s += w_in[i, j] * z[j]
-        for j in range(n):
-            s += w_res[i, j] * x[j]
+        x_new[i] = -centers[i]
+    for j in range(m):
+        zj = z[j]
+        for i in range(n):
+            x_new[i] += w_in_t[j, i] * zj
+    for j in range(n):
+        xj = x[j]
+        for i in range(n):
+            x_new[i] += w_res_t[j, i] * xj
+    for i in range(n):
+        s = x_new[i]
         g = math.exp(-0.5 * s * s)
         if act_code == 0:
             x_new[i] = (1.0 - s * s) * g
@@ -235,13 +250,17 @@ class WaveletEchoStateNetwork:
         self.params = params
         self.n_inputs = int(n_inputs)
         self.period = float(period)
-        self.input_weights = rng.uniform(-params.input_weight, params.input_weight, (n, n_inputs))
+        input_weights = rng.uniform(-params.input_weight, params.input_weight, (n, n_inputs))
         raw = rng.uniform(-1.0, 1.0, (n, n))
         radius = float(np.max(np.abs(np.linalg.eigvals(raw))))
         if not radius > 0:  # only for a degenerate draw (n = 1 with a zero entry)
             raw = np.eye(n)
             radius = 1.0
-        self.reservoir_weights = raw * (params.spectral_radius / radius)
+        reservoir_weights = raw * (params.spectral_radius / radius)
+        # The step kernel reads the weights transposed (_wesn_tick); the (N, m) and (N, N)
+        # properties are read-only views of these, so the two can never disagree.
+        self._input_weights_t = np.ascontiguousarray(input_weights.T)
+        self._reservoir_weights_t = np.ascontiguousarray(reservoir_weights.T)
         self.spectral_radius = float(np.max(np.abs(np.linalg.eigvals(self.reservoir_weights))))
         if not self.spectral_radius < 1.0:
             raise ValueError(f"wesn reservoir spectral radius must be < 1, got {self.spectral_radius}")
@@ -261,6 +280,20 @@ class WaveletEchoStateNetwork:
         self._weights[:] = 0.0
         self._output = 0.0
         self._norm = 0.0
+
+    @property
+    def input_weights(self) -> npt.NDArray[np.float64]:
+        """W_in, shape (N, m), read-only (drawn at construction)."""
+        view = self._input_weights_t.T
+        view.flags.writeable = False
+        return view
+
+    @property
+    def reservoir_weights(self) -> npt.NDArray[np.float64]:
+        """W, shape (N, N), read-only (drawn and rescaled at construction)."""
+        view = self._reservoir_weights_t.T
+        view.flags.writeable = False
+        return view
 
     @property
     def state(self) -> npt.NDArray[np.float64]:
@@ -304,8 +337,8 @@ class WaveletEchoStateNetwork:
         self._output, self._norm = _wesn_tick(
             self._state,
             self._scratch,
-            self.input_weights,
-            self.reservoir_weights,
+            self._input_weights_t,
+            self._reservoir_weights_t,
             self.centers,
             inputs,
             self._weights,
