@@ -255,6 +255,9 @@ _G_N, _G_K, _G_ALPHA, _G_JM, _G_JI, _G_K1, _G_K2, _G_K3, _G_K4 = 0, 1, 2, 3, 4, 
 _G_SIGN_SMOOTHING, _G_SIGN_GAIN, _G_VS_LOAD, _G_VS_MOTOR, _G_MEASURED, _G_C, _G_KS, _G_LIMIT = (
     9, 10, 11, 12, 13, 14, 15, 16)
 _N_SIGNALS = len(SIGNAL_NAMES)
+# _dsc_tick's ``lp``: (started, T*_f), then scratch for the tick's small vectors
+_W_THETA, _W_OMEGA_MOTOR, _W_Z, _W_ZL, _W_OMEGA, _W_LOGGED, _W_Z_RATE, _W_ZM, _W_PARTS, _W_SIZE = (
+    2, 6, 10, 14, 16, 20, 25, 29, 31, 35)
 
 
 @njit(cache=True)
@@ -277,12 +280,13 @@ def _chd_channel(bank: npt.NDArray[np.float64], channel: int, value: float,
 
 
 @njit(cache=True)
-def _wesn(x, x_new, w_in, w_res, centers, w_hat, cfg, z, error):  # type: ignore[no-untyped-def]
-    """WaveletEchoStateNetwork.step; ``cfg`` = (enabled, ΓT, leak, activation, ω0, ‖Ŵ‖, F̂),
-    the last two updated in place."""
+def _wesn(x, x_new, w_in_t, w_res_t, centers, w_hat, cfg, z, error):  # type: ignore[no-untyped-def]
+    """WaveletEchoStateNetwork.step; ``w_in_t``, ``w_res_t`` its weights transposed (as
+    :func:`~mms_twin.control.wesn._wesn_tick` reads them); ``cfg`` = (enabled, ΓT, leak,
+    activation, ω0, ‖Ŵ‖, F̂), the last two updated in place."""
     if cfg[0] == 0.0:
         return 0.0
-    out, norm = _wesn_tick(x, x_new, w_in, w_res, centers, z, w_hat, error, cfg[1], cfg[2],
+    out, norm = _wesn_tick(x, x_new, w_in_t, w_res_t, centers, z, w_hat, error, cfg[1], cfg[2],
                            int(cfg[3]), cfg[4], True)  # fmt: skip
     cfg[5] = norm
     cfg[6] = out
@@ -298,15 +302,16 @@ def _dsc_tick(  # type: ignore[no-untyped-def]
     """One tick of :meth:`DynamicSurfaceController.step` with CHD filters, as written there
     (module notes), in one compiled call. ``bias_kind`` 0 none, 1 constant (``const_bias`` =
     ω_1..4, β, active, preload, ρ, outside, flanks), 2 adaptive (its kernel on ``bias_s``,
-    ``bias_p``). ``lp`` = (started, T*_f). Writes ``out`` = τ (4, N·m motor side), the applied
-    bias (4), then the signals of SIGNAL_NAMES."""
+    ``bias_p``). ``lp`` = (started, T*_f, then scratch for the tick's small vectors: views of
+    it, so a tick allocates nothing). Writes ``out`` = τ (4, N·m motor side), the applied bias
+    (4), then the signals of SIGNAL_NAMES."""
     n = g[_G_N]
     k = g[_G_K]
     alpha = g[_G_ALPHA]
     inv_n = 1.0 / n
-    theta = np.empty(4)
-    omega_motor = np.empty(4)
-    z = np.empty(4)
+    theta = lp[_W_THETA:_W_THETA + 4]
+    omega_motor = lp[_W_OMEGA_MOTOR:_W_OMEGA_MOTOR + 4]
+    z = lp[_W_Z:_W_Z + 4]
     for i in range(4):
         theta[i] = phi[i] * inv_n
     for i in range(4):
@@ -320,7 +325,7 @@ def _dsc_tick(  # type: ignore[no-untyped-def]
     a1f, a1r = _chd_channel(bank, 0, a1, cg)
     e2 = x2 - a1f
     vs = g[_G_VS_LOAD]
-    zl = np.empty(2)
+    zl = lp[_W_ZL:_W_ZL + 2]
     zl[0] = min(max(x2 / vs, -1.0), 1.0)
     zl[1] = min(max(a1f / vs, -1.0), 1.0)
     f_load = _wesn(wl_x, wl_xn, wl_win, wl_wres, wl_c, wl_w, wl_cfg, zl, e2)
@@ -330,11 +335,13 @@ def _dsc_tick(  # type: ignore[no-untyped-def]
         lp[1] = demand
     lp[1] += g[_G_SIGN_GAIN] * (demand - lp[1])
     demand_lp = lp[1]
-    omega = np.zeros(4)
-    logged = np.zeros(5)
+    omega = lp[_W_OMEGA:_W_OMEGA + 4]
+    logged = lp[_W_LOGGED:_W_LOGGED + 5]
+    omega[:] = 0.0
+    logged[:] = 0.0
     beta = 0.0
     if bias_kind == 2:
-        z_rate = np.empty(4)
+        z_rate = lp[_W_Z_RATE:_W_Z_RATE + 4]
         for i in range(4):
             z_rate[i] = omega_motor[i] - x2
         _advance_kernel(bias_s, bias_p, time, z, demand_lp, z_rate, True)
@@ -363,7 +370,7 @@ def _dsc_tick(  # type: ignore[no-untyped-def]
     a3f, a3r = _chd_channel(bank, 2, a3, cg)
     e4 = x4 - a3f
     vs = g[_G_VS_MOTOR]
-    zm = np.empty(2)
+    zm = lp[_W_ZM:_W_ZM + 2]
     zm[0] = min(max(x4 / vs, -1.0), 1.0)
     zm[1] = min(max(a3f / vs, -1.0), 1.0)
     f_motor = _wesn(wm_x, wm_xn, wm_win, wm_wres, wm_c, wm_w, wm_cfg, zm, e4)
@@ -395,7 +402,7 @@ def _dsc_tick(  # type: ignore[no-untyped-def]
         out[i] = common
         out[4 + i] = 0.0
     if bias_kind != 0 or ks > 0.0:
-        parts = np.zeros(4)
+        parts = lp[_W_PARTS:_W_PARTS + 4]
         scale = 1.0
         for i in range(4):
             part = 0.0 if bias_kind == 0 else omega[i]
@@ -484,7 +491,7 @@ class DynamicSurfaceController:
         self._demand_lp: float | None = None
         self._z_load = np.zeros(2)
         self._z_motor = np.zeros(2)
-        self._lp = np.zeros(2)  # the compiled tick's (started, T*_f)
+        self._lp = np.zeros(_W_SIZE)  # the compiled tick's (started, T*_f) and its scratch
         self._const_bias = np.zeros(10)
         self._fused: tuple | None = None
         if isinstance(filters, ContinuousHybridDifferentiator) and (
@@ -522,7 +529,7 @@ class DynamicSurfaceController:
 
     @staticmethod
     def _wesn_arrays(net: WaveletEchoStateNetwork, cfg: npt.NDArray[np.float64]) -> tuple:
-        return (net._state, net._scratch, net.input_weights, net.reservoir_weights, net.centers,
+        return (net._state, net._scratch, net._input_weights_t, net._reservoir_weights_t, net.centers,
                 net._weights, cfg)  # fmt: skip
 
     def reset(self) -> None:
