@@ -141,3 +141,30 @@ def test_measurement_types_are_untouched():
                         rng=np.random.default_rng(0))
     c.step(m, Reference(0.0, 0.0))
     assert np.all(m.motor_angles == 0.0)
+
+
+@pytest.mark.parametrize("name", ["proposed", "dsc-chd-cbias"])
+def test_compiled_tick_cost_times_the_controllers_own_tick(name):
+    """The compiled figure's kernel gives, tick for tick, the commands ``step`` gives on the same
+    inputs (so it times the real tick, not a stand-in); controllers without one get None."""
+    import mms_twin.control.bench as bench
+
+    inputs = synthetic_inputs(300, design=DESIGN, control_period=1e-3)
+    stepped = make_controller(name, None, design=DESIGN, control_period=1e-3, rng=np.random.default_rng(0))
+    expected = 0.0
+    for m, r in inputs:
+        expected += float(stepped.step(m, r).motor_torque[0])
+    compiled = make_controller(name, None, design=DESIGN, control_period=1e-3, rng=np.random.default_rng(0))
+    readings = np.array([[m.time, *m.motor_angles, *m.motor_velocities, m.load_angle, m.load_velocity]
+                         for m, _ in inputs])  # fmt: skip
+    references = np.array([[r.angle, r.velocity] for _, r in inputs])
+    out = np.empty(8 + len(compiled.signal_names))
+    assert bench._compiled_ticks(readings, references, out, *compiled.compiled_tick) == expected
+    assert bench.compiled_tick_cost(name, n_ticks=50, repeats=1, design=DESIGN) > 0
+
+
+@pytest.mark.parametrize("name", ["pid", "dsc-fof"])
+def test_compiled_tick_cost_is_none_without_a_compiled_tick(name):
+    from mms_twin.control.bench import compiled_tick_cost
+
+    assert compiled_tick_cost(name, n_ticks=10, repeats=1, design=DESIGN) is None

@@ -10,8 +10,11 @@ import time
 from collections.abc import Mapping
 
 import numpy as np
+import numpy.typing as npt
 
+from mms_twin._jit import njit
 from mms_twin.control.base import N_MOTORS, DesignModel, Measurement, Reference
+from mms_twin.control.dsc import DynamicSurfaceController, _dsc_tick
 from mms_twin.control.registry import make_controller
 
 def synthetic_inputs(
@@ -112,4 +115,60 @@ def tick_cost(
     return best
 
 
-__all__ = ["synthetic_inputs", "tick_cost"]
+@njit(cache=True)
+def _compiled_ticks(readings, references, out, *tick):  # type: ignore[no-untyped-def]
+    """``_dsc_tick`` on every row of ``readings`` (time, 4 motor angles, 4 motor velocities,
+    load angle, load velocity) and ``references`` (angle, velocity), as the compiled loop
+    (run/fused.py) calls it; returns the sum of the commands so the work cannot be dropped."""
+    total = 0.0
+    for k in range(readings.shape[0]):
+        m = readings[k]
+        _dsc_tick(m[1:5], m[5:9], m[9], m[10], m[0], references[k, 0], references[k, 1], *tick, out)
+        total += out[0]
+    return total
+
+
+def compiled_tick_cost(
+    name: str,
+    n_ticks: int = 5000,
+    *,
+    params: object | Mapping[str, object] | None = None,
+    design: DesignModel,
+    control_period: float = 1.0e-3,
+    seed: int = 0,
+    repeats: int = 3,
+) -> float | None:
+    """Wall time of one tick of controller ``name`` called from compiled code, s per tick, as
+    the closed loop's compiled blocks call it (no Python, no output objects); None when the
+    controller has no compiled tick (``pid``, ``dsc-fof``, your own).
+
+    The same inputs, warm-up and best-of-``repeats`` as :func:`tick_cost`, whose figure adds
+    the Python call and the :class:`~mms_twin.control.base.ControlOutput` it returns; this one
+    is the controller's share of a tick of ``mms-twin run``.
+    """
+    if not n_ticks >= 1:
+        raise ValueError(f"n_ticks must be >= 1, got {n_ticks}")
+
+    def fresh() -> DynamicSurfaceController | None:
+        c = make_controller(name, params, design=design, control_period=control_period,
+                            rng=np.random.default_rng(seed))  # fmt: skip
+        return c if isinstance(c, DynamicSurfaceController) and c.compiled_tick is not None else None
+
+    if fresh() is None:
+        return None
+    inputs = synthetic_inputs(n_ticks, design=design, control_period=control_period)
+    readings: npt.NDArray[np.float64] = np.array(
+        [[m.time, *m.motor_angles, *m.motor_velocities, m.load_angle, m.load_velocity] for m, _ in inputs])
+    references = np.array([[r.angle, r.velocity] for _, r in inputs])
+    out = np.empty(2 * N_MOTORS + len(fresh().signal_names))
+    _compiled_ticks(readings[:10], references[:10], out, *fresh().compiled_tick)  # load the kernel
+    best = math.inf
+    for _ in range(max(1, repeats)):
+        tick = fresh().compiled_tick  # every pass from the same start, as tick_cost resets
+        start = time.perf_counter()
+        _compiled_ticks(readings, references, out, *tick)
+        best = min(best, (time.perf_counter() - start) / n_ticks)
+    return best
+
+
+__all__ = ["compiled_tick_cost", "synthetic_inputs", "tick_cost"]

@@ -204,7 +204,7 @@ def machine_line() -> str:
 
 def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     """Measure and format the figures (one run, same process, same load)."""
-    from mms_twin.control.bench import tick_cost
+    from mms_twin.control.bench import compiled_tick_cost, tick_cost
     from mms_twin.io.rerun_sink import RerunSink
     from mms_twin.plant import narrow, pretest, proxy
     from mms_twin.plant.mjcf import baseline_model, build_model
@@ -247,6 +247,7 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
     protocol_period, _ = _closed_loop_period(scenario, compiled=False)
     design = design_model(scenario)
     ctrl_tick = tick_cost(controller, n_ticks=2000, repeats=REPEATS, design=design)
+    ctrl_compiled = compiled_tick_cost(controller, n_ticks=2000, repeats=REPEATS, design=design)
 
     trace = result.trace
     with tempfile.TemporaryDirectory() as tmp:
@@ -289,6 +290,9 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         ("bare mj_step replaying that run", f"{replay_tick * 1e6:.0f} us/period",
          f"{period / replay_tick:.2f}x real time"),
         (f"{controller} tick alone", f"{ctrl_tick * 1e6:.1f} us/tick", f"{ctrl_tick / twin_period:.1%} of a twin period"),
+        ("  the same called from compiled code, as the loop runs it",
+         "(no compiled tick)" if ctrl_compiled is None else f"{ctrl_compiled * 1e6:.2f} us/tick",
+         "" if ctrl_compiled is None else f"{ctrl_compiled / replay_tick:.1%} of that replay's period"),
         ("Rerun recording", f"{record_tick * 1e6:.1f} us/tick", f"{record_tick / twin_period:.1%} of a twin period"),
         ("lumped plant, open loop", f"{lumped_open * 1e6:.1f} us/period", f"{period / lumped_open:.1f}x real time"),
         (f"closed loop lumped + {controller}", f"{lumped_closed * 1e6:.1f} us/tick", f"{period / lumped_closed:.1f}x real time"),
@@ -319,6 +323,11 @@ def bench(*, seconds: float = 2.0, controller: str = "proposed") -> str:
         f" {goal['run_cpu'] / goal['replay_cpu']:.2f} CPU time",
         f"    of which the loop (that run without its recording / the replay): {goal['loop_wall'] / replay_tick:.2f} wall,"
         f" {goal['loop_cpu'] / goal['replay_cpu']:.2f} CPU time",
+    ]
+    if ctrl_compiled is not None:
+        lines.append(f"    of which the {controller} tick alone (compiled tick / the replay's period): "
+                     f"{1 + ctrl_compiled / replay_tick:.2f}")
+    lines += [
         f"  closed loop / twin plant alone:                {closed_period / twin_period:.2f}",
         f"  closed loop, compiled blocks / protocol path:  {closed_period / protocol_period:.2f}",
         f"  {controller} tick / twin physics period:        {ctrl_tick / twin_period:.3f}",
