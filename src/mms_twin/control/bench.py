@@ -144,7 +144,25 @@ def compiled_tick_cost(
 
     The same inputs, warm-up and best-of-``repeats`` as :func:`tick_cost`, whose figure adds
     the Python call and the :class:`~mms_twin.control.base.ControlOutput` it returns; this one
-    is the controller's share of a tick of ``mms-twin run``.
+    is the controller's share of a tick of ``mms-twin run``. Every timed pass starts from a
+    freshly built controller (the compiled tick's state lives in its arrays).
+
+    Parameters
+    ----------
+    name : str
+        Controller name (registry).
+    n_ticks : int
+        Timed ticks, >= 1.
+    params : dataclass, mapping or None
+        Controller parameters (None: defaults).
+    design : DesignModel
+        Nominal plant.
+    control_period : float
+        s.
+    seed : int
+        Seed of the controller's generator.
+    repeats : int
+        Timed passes, >= 1.
     """
     if not n_ticks >= 1:
         raise ValueError(f"n_ticks must be >= 1, got {n_ticks}")
