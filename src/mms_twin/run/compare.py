@@ -48,10 +48,8 @@ def _run_one(scenario_data: dict[str, Any], controller: str, seed: int, out_dir:
 
     try:
         scenario = parse_scenario({**scenario_data, "seed": seed}).with_controller(controller)
-        # recording_helper=False: a helper interpreter per run would cost each run rerun's
-        # import again and compete with the other jobs for the cores
         outcome = run_scenario(scenario, out_dir=out_dir, quiet=True, command=command,
-                               warn=lambda _: None, recording_helper=False)
+                               warn=lambda _: None)
         return outcome.summary
     except Exception as exc:  # noqa: BLE001 - reported in the table, never silently
         reason = " ".join(str(exc).split())

@@ -221,10 +221,6 @@ class _GuardedSink:
         except KeyboardInterrupt as exc:
             self._interrupted(exc, "at close")
 
-    def loop_ended(self) -> None:
-        """The loop is over: a failure or signal from here on drops only the recording."""
-        self._after_loop = True
-
     def close(self) -> None:
         if self._sink is None:
             return
@@ -240,18 +236,7 @@ class _GuardedSink:
 
 
 RECORD_BLOCK_TICKS = 10_000
-"""Ticks per block sent to a file-only Rerun recording written after the loop (10 s at 1 kHz;
-the recording helper gets HELPER_BLOCK_TICKS, live viewers 200)."""
-
-HELPER_BLOCK_TICKS = 500
-"""Ticks per block sent to the recording helper during the loop: small enough that the last
-block, the one the run waits for, is short (docs/plant.md, "The closed loop against bare
-physics")."""
-
-RECORDING_HELPER = True
-"""A file-only recording is written by a helper process while the loop runs
-(:class:`mms_twin.io.recorder.RecorderProcess`); False: by this process after the loop. Runs
-of ``sweep`` and ``compare`` pass ``recording_helper=False``: their jobs already use every core."""
+"""Ticks per block sent to a file-only Rerun recording (10 s at 1 kHz; live viewers get 200)."""
 
 
 ControllerBuilder = Callable[[DesignModel, np.random.Generator], Controller]
@@ -302,16 +287,13 @@ def execute(
     command: str | None = None,
     target: Path | None = None,
     warn: Callable[[str], None] = _warn,
-    recording_helper: bool | None = None,
 ) -> Execution:
     """Build the plant and the controller, run the closed loop, compute metrics and the summary.
 
     The one code path of ``mms-twin run`` (:func:`run_scenario`) and of :func:`mms_twin.simulate`;
     it writes only ``recording.rrd``, never the summary or trace. A live viewer's sink streams
-    while the loop runs. A file-only recording is written by a helper process started before
-    anything is built, fed blocks of rows as the loop makes them (:data:`RECORDING_HELPER`), or
-    else by this process after the loop from the same blocks; either way rerun is not imported
-    here before the first tick (docs/plant.md, "Start-up").
+    while the loop runs; a file-only recording is written after the loop from the same chunks,
+    so rerun is not imported before the first tick (docs/plant.md, "Start-up").
 
     Parameters
     ----------
@@ -333,52 +315,11 @@ def execute(
         Write ``recording.rrd`` (needs ``out_dir``); default ``scenario.outputs.recording``.
     spawn, connect_url, web
         Stream live to a new Rerun viewer, a running one, or the web viewer served for the run.
-    recording_helper : bool, optional
-        Write a file-only recording from a helper process during the loop (default
-        :data:`RECORDING_HELPER`); False: in this process, after the loop.
     quiet : bool
         No progress bar.
     command : str, optional
         The command line recorded in the summary.
     """
-    record = (scenario.outputs.recording if recording is None else recording) and out_dir is not None
-    live = bool(spawn or connect_url or web)
-    helper = None
-    if record and not live and (RECORDING_HELPER if recording_helper is None else recording_helper):
-        from mms_twin.io.recorder import RecorderProcess
-
-        try:
-            helper = RecorderProcess()  # first: its imports run beside everything below
-        except OSError:
-            helper = None  # no child process to be had: this process writes the recording
-    try:
-        return _execute(scenario, build=build, controller_label=controller_label, out_dir=out_dir, record=record,
-                        live=live, helper=helper, spawn=spawn, connect_url=connect_url, web=web, quiet=quiet,
-                        command=command, target=target, warn=warn)  # fmt: skip
-    except BaseException:
-        if helper is not None:
-            helper.abort()  # a run that raised leaves no child behind
-        raise
-
-
-def _execute(
-    scenario: Scenario,
-    *,
-    build: ControllerBuilder | None,
-    controller_label: str | None,
-    out_dir: Path | None,
-    record: bool,
-    live: bool,
-    helper: Any,
-    spawn: bool,
-    connect_url: str | None,
-    web: bool,
-    quiet: bool,
-    command: str | None,
-    target: Path | None,
-    warn: Callable[[str], None],
-) -> Execution:
-    """:func:`execute`'s run, with its recording decided (``record``, ``live``, ``helper``)."""
     plant_rng, controller_rng = seeds(scenario)
     plant = make_plant(scenario)
     design = design_model(scenario)
@@ -388,22 +329,25 @@ def _execute(
         controller = build(design, controller_rng)
     label = controller_label or scenario.controller
     signals = sample_signals(scenario)
+    record = (scenario.outputs.recording if recording is None else recording) and out_dir is not None
     write_trace = scenario.outputs.trace and out_dir is not None
+
+    live = bool(spawn or connect_url or web)
 
     def open_sink(*, after_loop: bool) -> _GuardedSink:
         def make_sink() -> Any:
-            kwargs = dict(
+            from mms_twin.io.rerun_sink import RerunSink  # rerun import is slow: only when used
+
+            return RerunSink(
                 recording_path=out_dir / "recording.rrd" if record and out_dir is not None else None,
+                spawn=spawn,
+                connect_url=connect_url,
                 backlash_half_width=design.backlash_half_width,
                 model=_view_model(plant, scenario),
                 display_rate=scenario.outputs.display_rate,
                 recording_id=f"{scenario.name}-{label}-seed{scenario.seed}",
+                web=web,
             )
-            if helper is not None:
-                return helper.open(**kwargs)
-            from mms_twin.io.rerun_sink import RerunSink  # rerun import is slow: only when used
-
-            return RerunSink(**kwargs, spawn=spawn, connect_url=connect_url, web=web)
 
         what = (f"live viewer {connect_url}" if connect_url else
                 "spawned viewer" if spawn else "web viewer" if web else None)
@@ -411,11 +355,9 @@ def _execute(
                             after_loop=after_loop)
 
     # A live viewer watches the run as it goes: its sink streams from the first chunk. A file
-    # alone is written by the helper process as the loop goes, or else after the loop from the
-    # same chunks; rerun is never imported here before the first tick (docs/plant.md, "Start-up").
+    # alone is written after the loop from the same chunks, so neither importing rerun nor
+    # setting up the recording is on the path to the first tick (docs/plant.md, "Start-up").
     sink = None
-    if helper is not None:
-        sink = open_sink(after_loop=False)
     if live:
         sink = open_sink(after_loop=False)
         if sink.viewer is not None:
@@ -424,11 +366,10 @@ def _execute(
             print(f"live view: open {sink.web_url} in a browser", file=sys.stderr)
     progress = Progress(scenario.duration, label=f"{scenario.name}:{label}", quiet=quiet)
 
-    # A live sink gets a chunk every 200 ticks, the helper every HELPER_BLOCK_TICKS. A file-only
-    # recording made here is sent after the loop in blocks of RECORD_BLOCK_TICKS: every chunk
-    # costs a fixed ~45 send_columns calls, one per entity (docs/plant.md, "The closed loop
-    # against bare physics"). Progress moves every chunk.
-    chunk_ticks = 200 if live else HELPER_BLOCK_TICKS if helper is not None else 2000
+    # A live sink gets a chunk every 200 ticks. A file-only recording is sent after the loop in
+    # blocks of RECORD_BLOCK_TICKS: every chunk costs a fixed ~45 send_columns calls, one per
+    # entity (docs/plant.md, "The closed loop against bare physics"). Progress moves every chunk.
+    chunk_ticks = 200 if live else 2000
     sent = 0
 
     def send(trace, stop: int) -> None:
@@ -438,7 +379,7 @@ def _execute(
         sent = stop
 
     def on_chunk(trace, start: int, stop: int) -> None:
-        send(trace, stop)  # only a live sink or the helper exists during the loop
+        send(trace, stop)  # only a live sink exists during the loop
         progress.update(stop * scenario.control_period)
 
     if scenario.plant.kind == "twin" and not scenario.faults:
@@ -452,8 +393,6 @@ def _execute(
         on_chunk=on_chunk, chunk_ticks=chunk_ticks,
     )
     send(result.trace, result.ticks)  # the rows since the last block
-    if helper is not None and sink is not None:
-        sink.loop_ended()  # from here a signal drops the recording, not the results
     loop_time, loop_cpu = time.perf_counter() - wall_start, time.process_time() - cpu_start
     progress.close()
 
@@ -464,10 +403,10 @@ def _execute(
         steady_start=scenario.check.steady_start,
         control_period=scenario.control_period,
     )
-    if record and not live and helper is None:
+    if record and not live:
         sink = open_sink(after_loop=True)  # made outside the timed part, as a live sink is made before the loop
     close_start, close_cpu = time.perf_counter(), time.process_time()
-    if sink is not None and not live and helper is None:
+    if sink is not None and not live:
         for start in range(0, result.ticks, RECORD_BLOCK_TICKS):
             stop = min(start + RECORD_BLOCK_TICKS, result.ticks)
             sink.send_chunk(result.trace.as_dict(start, stop), stop * scenario.control_period)
@@ -477,8 +416,6 @@ def _execute(
         sink.close()
     wall_time = loop_time + (time.perf_counter() - close_start)  # the loop and the recording
     cpu_time = loop_cpu + (time.process_time() - close_cpu)  # the same span in CPU time, all threads
-    if helper is not None:
-        cpu_time += helper.cpu_time  # and the helper's, from the sink's making to the file's close
     completed = result.termination is Termination.COMPLETED
     envelope_ok = completed and metrics["envelope_violation_fraction"] == 0.0
     bound_checks = _bound_checks(scenario, metrics)
@@ -551,7 +488,6 @@ def run_scenario(
     recording: bool | None = None,
     force: bool = False,
     warn: Callable[[str], None] = _warn,
-    recording_helper: bool | None = None,
 ) -> RunOutcome:
     """Run ``scenario`` and write its result files into ``out_dir``.
 
@@ -565,9 +501,8 @@ def run_scenario(
     warn : callable, optional
         Receives the one-line message of a failing sink (default: stderr).
 
-    ``build``, ``controller_label``, ``recording`` and ``recording_helper`` pass through to
-    :func:`execute` (the Python API's controller objects; a recording forced on or off; where
-    a file-only recording is written).
+    ``build``, ``controller_label`` and ``recording`` pass through to :func:`execute` (the
+    Python API's controller objects; a recording forced on or off).
 
     Raises
     ------
@@ -581,7 +516,7 @@ def run_scenario(
         run = execute(
             scenario, build=build, controller_label=controller_label, out_dir=staging, target=target,
             recording=recording, spawn=spawn, connect_url=connect_url, web=web, quiet=quiet,
-            command=command, warn=warn, recording_helper=recording_helper,
+            command=command, warn=warn,
         )
         summary, trace = run.summary, run.trace
         if summary["files"]["trace"]:

@@ -99,8 +99,7 @@ def _run_task(run_id: str, scenario_data: Mapping[str, Any], run_dir: str) -> di
     shutil.rmtree(run_dir, ignore_errors=True)
     try:
         scenario = parse_scenario(scenario_data, source=f"run {run_id}")
-        # recording_helper=False: the jobs use every core already (run/runner.py RECORDING_HELPER)
-        summary = run_scenario(scenario, out_dir=run_dir, quiet=True, recording_helper=False).summary
+        summary = run_scenario(scenario, out_dir=run_dir, quiet=True).summary
         result = {
             "status": _STATUS[summary["termination"]],
             "message": summary["message"],
