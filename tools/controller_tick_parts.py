@@ -77,13 +77,16 @@ def _wesn_loop(zs, x, x_new, w_in_t, w_res_t, centers, w_hat):  # type: ignore[n
 
 @njit
 def _fixed_points(inputs, period, n_sub, eps, a1, a2, b1, b2, p, q, counts):  # type: ignore[no-untyped-def]
-    """chd_advance over ``inputs``, counting passes whose y came out unchanged (counts[0]) of all
-    passes but the last of each substep (counts[1])."""
+    """chd_advance's own arithmetic over ``inputs``, counting passes whose y came out unchanged
+    (counts[0]) of all passes but the last of each substep (counts[1]); counts[2] is the number
+    of periods whose end state differs from ``chd_advance``'s (0: the count is about the real
+    iteration)."""
     h = period / n_sub
     inv_eps2 = 1.0 / (eps * eps)
     x1, x2 = inputs[0], 0.0
     for k in range(1, inputs.shape[0]):
         v_prev, v = inputs[k - 1], inputs[k]
+        ref1, ref2 = chd_advance(x1, x2, v_prev, v, period, n_sub, eps, a1, a2, b1, b2, p, q)
         for j in range(n_sub):
             vj = v_prev + (v - v_prev) * (j + 1) / n_sub
             d = x1 - vj
@@ -93,7 +96,9 @@ def _fixed_points(inputs, period, n_sub, eps, a1, a2, b1, b2, p, q, counts):  # 
                 aw = abs(eps * y)
                 g1 = min(a2 * ad ** (p - 1.0), _GAIN_CAP) if ad > 0.0 else _GAIN_CAP
                 g2 = min(b2 * aw ** (q - 1.0), _GAIN_CAP) if aw > 0.0 else _GAIN_CAP
-                new = (x2 - h * (a1 + g1) * inv_eps2 * d) / (1.0 + h * ((b1 + g2) / eps) + h * h * ((a1 + g1) * inv_eps2))
+                big_a = (a1 + g1) * inv_eps2
+                big_b = (b1 + g2) / eps
+                new = (x2 - h * big_a * d) / (1.0 + h * big_b + h * h * big_a)
                 if i < _SECANT_PASSES - 1:
                     counts[1] += 1
                     if new == y:
@@ -101,6 +106,8 @@ def _fixed_points(inputs, period, n_sub, eps, a1, a2, b1, b2, p, q, counts):  # 
                 y = new
             x2 = y
             x1 = x1 + h * x2
+        if x1 != ref1 or x2 != ref2:
+            counts[2] += 1
 
 
 def _best(fn, *args, passes: int = 5) -> float:
@@ -136,11 +143,12 @@ def main() -> None:
     print(f"{'one WESN step, N = 20:':<40}{t * 1e9:6.0f} ns")
     run = execute(scenario, recording=False, quiet=True)
     trace = run.trace
-    counts = np.zeros(2, dtype=np.int64)
+    counts = np.zeros(3, dtype=np.int64)
     for channel in (trace["ctrl.alpha1"], trace["ctrl.alpha2"] - trace["meas.load_angle"], trace["ctrl.alpha3"]):
         _fixed_points(np.ascontiguousarray(channel), 1e-3, c.n_substeps, c.epsilon, c.a1, c.a2, c.b1, c.b2, c.p,
                       c.q, counts)  # fmt: skip
-    print(f"secant passes that left y unchanged before the last: {counts[0]} of {counts[1]}")
+    print(f"secant passes that left y unchanged before the last: {counts[0]} of {counts[1]}"
+          f" (periods differing from chd_advance: {counts[2]})")
 
 
 if __name__ == "__main__":
